@@ -1,0 +1,1 @@
+"""isr package."""
