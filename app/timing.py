@@ -1,0 +1,84 @@
+"""Per-episode timing figures of the control loop: period error, overruns, data ages."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+def _percentiles_ms(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"p50_ms": 0.0, "p99_ms": 0.0, "max_ms": 0.0}
+    arr = np.abs(np.asarray(values, dtype=np.float64)) * 1e3
+    return {
+        "p50_ms": float(np.percentile(arr, 50)),
+        "p99_ms": float(np.percentile(arr, 99)),
+        "max_ms": float(arr.max()),
+    }
+
+
+@dataclass
+class EpisodeTiming:
+    """Accumulates what one episode's ticks measured; memory is a few floats per tick."""
+
+    period_s: float
+    ticks: int = 0
+    overruns: int = 0
+    period_errors_s: list[float] = field(default_factory=list)
+    leader_ages_s: list[float] = field(default_factory=list)
+    follower_ages_s: list[float] = field(default_factory=list)
+    camera_ages_s: dict[str, list[float]] = field(default_factory=dict)
+    camera_repeats: dict[str, int] = field(default_factory=dict)  # tick reused the previous frame
+    camera_skipped: dict[str, int] = field(default_factory=dict)  # captured frames never recorded
+    _last_camera_index: dict[str, int] = field(default_factory=dict)
+    started_at: float | None = None
+    ended_at: float | None = None
+
+    def add_tick(self, period_error_s: float, overran: bool, leader_age_s: float,
+                 follower_age_s: float, now: float) -> None:
+        if self.started_at is None:
+            self.started_at = now
+        self.ended_at = now
+        self.ticks += 1
+        self.overruns += int(overran)
+        self.period_errors_s.append(period_error_s)
+        self.leader_ages_s.append(leader_age_s)
+        self.follower_ages_s.append(follower_age_s)
+
+    def add_camera(self, name: str, age_s: float, frame_index: int) -> None:
+        self.camera_ages_s.setdefault(name, []).append(age_s)
+        last = self._last_camera_index.get(name)
+        if last is not None:
+            if frame_index == last:
+                self.camera_repeats[name] = self.camera_repeats.get(name, 0) + 1
+            elif frame_index > last + 1:
+                self.camera_skipped[name] = self.camera_skipped.get(name, 0) + frame_index - last - 1
+        self.camera_repeats.setdefault(name, 0)
+        self.camera_skipped.setdefault(name, 0)
+        self._last_camera_index[name] = frame_index
+
+    @property
+    def duration_s(self) -> float:
+        if self.started_at is None or self.ended_at is None:
+            return 0.0
+        return self.ended_at - self.started_at + self.period_s
+
+    @property
+    def achieved_hz(self) -> float:
+        d = self.duration_s
+        return self.ticks / d if d > 0 else 0.0
+
+    def summary(self) -> dict:
+        return {
+            "ticks": self.ticks,
+            "overruns": self.overruns,
+            "achieved_hz": round(self.achieved_hz, 3),
+            "duration_s": round(self.duration_s, 3),
+            "period_error": _percentiles_ms(self.period_errors_s),
+            "leader_age": _percentiles_ms(self.leader_ages_s),
+            "follower_age": _percentiles_ms(self.follower_ages_s),
+            "camera_age": {k: _percentiles_ms(v) for k, v in self.camera_ages_s.items()},
+            "camera_repeated_frames": dict(self.camera_repeats),
+            "camera_skipped_frames": dict(self.camera_skipped),
+        }
