@@ -1,0 +1,304 @@
+"""Camera interface: config, the FrameSource protocol, and a Camera owning one capture thread.
+
+A `FrameSource` is the device-specific part (OpenCV/V4L2, RealSense, the simulator): it opens,
+blocks in `read()` until the next frame and closes. `Camera` runs that source on its own thread,
+keeps only the newest frame with its capture time, and reports how the stream is doing. Consumers
+(the 30 Hz control tick) never block on a device: they take `latest()` or wait on `wait_for_frame()`.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from dataclasses import dataclass
+from typing import Literal, Protocol, runtime_checkable
+
+import numpy as np
+
+Backend = Literal["opencv", "realsense", "sim"]
+BACKENDS: tuple[str, ...] = ("opencv", "realsense", "sim")
+
+#: Camera states reported by `CameraStats.status`.
+STATUS_DISCONNECTED = "disconnected"  # never connected, or disconnect() was called
+STATUS_STARTING = "starting"  # connected, no frame yet
+STATUS_STREAMING = "streaming"
+STATUS_STALE = "stale"  # connected, but the newest frame is older than stale_after_s
+STATUS_UNPLUGGED = "unplugged"  # the source ended (read() returned None) or failed (read() raised)
+
+
+class CameraError(RuntimeError):
+    """A camera could not be set up or opened (bad config, missing backend, device not found)."""
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """One camera. `device` is a V4L2 path, an index or a video file (opencv); `serial` selects a
+    RealSense by serial number (realsense; None = the only one plugged in)."""
+
+    name: str
+    backend: Backend
+    width: int = 640
+    height: int = 480
+    fps: float = 30.0
+    device: str | int | None = None
+    serial: str | None = None
+    #: A frame older than this makes the camera "stale" (seconds).
+    stale_after_s: float = 0.5
+    #: Sliding window over which `achieved_fps` is measured (seconds).
+    fps_window_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not self.name:
+            raise ValueError("camera name must be a non-empty string")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"camera {self.name!r}: backend must be one of {BACKENDS}, got {self.backend!r}")
+        for key in ("width", "height"):
+            value = getattr(self, key)
+            if not isinstance(value, int) or not 16 <= value <= 8192:
+                raise ValueError(f"camera {self.name!r}: {key} must be an integer in 16..8192 px, got {value!r}")
+        if not 0 < float(self.fps) <= 1000:
+            raise ValueError(f"camera {self.name!r}: fps must be in (0, 1000], got {self.fps!r}")
+        if not self.stale_after_s > 0:
+            raise ValueError(f"camera {self.name!r}: stale_after_s must be > 0 s, got {self.stale_after_s!r}")
+        if not self.fps_window_s > 0:
+            raise ValueError(f"camera {self.name!r}: fps_window_s must be > 0 s, got {self.fps_window_s!r}")
+
+
+@runtime_checkable
+class FrameSource(Protocol):
+    """What a camera backend implements. `read()` blocks until the next frame and returns it as an
+    HxWx3 uint8 RGB array; None means end of stream / unplugged. Sources that can tell may expose
+    `frames_skipped: int` (frames the device produced but this reader never received)."""
+
+    def open(self) -> float:
+        """Start streaming; return the frame rate actually obtained (frames/s)."""
+        ...
+
+    def read(self) -> np.ndarray | None: ...
+
+    def close(self) -> None: ...
+
+
+@dataclass(frozen=True, eq=False)
+class CameraFrame:
+    """One captured frame. `image` is read-only RGB; `t_monotonic` is time.monotonic() right after the
+    source's read returned; `index` counts frames received by this Camera since connect(), from 0."""
+
+    image: np.ndarray
+    t_monotonic: float
+    index: int
+
+    def age_s(self, now: float | None = None) -> float:
+        return (time.monotonic() if now is None else now) - self.t_monotonic
+
+
+@dataclass(frozen=True)
+class CameraStats:
+    """Health of one camera stream.
+
+    - `frames`: frames received since connect().
+    - `achieved_fps`: receive rate over the last `fps_window_s` (0 when fewer than 2 frames there).
+    - `dropped` = `skipped_by_source` + `overwritten_unread`: frames that never reached a consumer.
+      `skipped_by_source` is what the device says it lost (RealSense frame-number gaps, the
+      simulator's missed deadlines; 0 when the source cannot tell); `overwritten_unread` counts
+      frames replaced by a newer one before any `latest()`/`wait_for_frame()` returned them.
+    - `stale`: no frame newer than `stale_after_s` (also true before the first frame arrives).
+    - `connected`: the capture thread is running and the source has not ended.
+    - `last_error`: why the stream ended or failed, else None.
+    """
+
+    frames: int
+    achieved_fps: float
+    dropped: int
+    stale: bool
+    connected: bool
+    last_error: str | None
+    status: str = STATUS_DISCONNECTED
+    skipped_by_source: int = 0
+    overwritten_unread: int = 0
+    latest_age_s: float | None = None
+    fps_requested: float = 0.0
+    fps_obtained: float = 0.0
+
+
+class Camera:
+    """One camera with its capture thread (LeRobot-style: config dataclass, connect/disconnect)."""
+
+    def __init__(self, config: CameraConfig, source: FrameSource | None = None) -> None:
+        self.config = config
+        if source is None:
+            from drivers.cameras import make_source  # late: the backends import this module
+
+            source = make_source(config)
+        self._source = source
+        self._cond = threading.Condition()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._reset_counters()
+        self._ever_connected = False
+
+    def _reset_counters(self) -> None:
+        self._latest: CameraFrame | None = None
+        self._latest_was_read = True
+        self._frames = 0
+        self._overwritten_unread = 0
+        self._capture_times: collections.deque[float] = collections.deque()
+        self._streaming = False
+        self._ended = False
+        self._last_error: str | None = None
+        self._fps_obtained = 0.0
+        self._connected_at = 0.0
+
+    # ------------------------------------------------------------------ lifecycle
+    @property
+    def name(self) -> str:
+        return self.config.name
+
+    @property
+    def is_connected(self) -> bool:
+        with self._cond:
+            return self._streaming
+
+    @property
+    def fps_obtained(self) -> float:
+        return self._fps_obtained
+
+    def connect(self) -> None:
+        """Open the source and start the capture thread. Errors opening the device are raised here."""
+        if self._thread is not None:
+            raise CameraError(f"camera {self.name!r} is already connected")
+        with self._cond:
+            self._reset_counters()
+        try:
+            fps = float(self._source.open())
+        except CameraError:
+            raise
+        except Exception as exc:  # device libraries raise all kinds of things; name the camera
+            raise CameraError(f"camera {self.name!r}: could not open source: {exc}") from exc
+        with self._cond:
+            self._fps_obtained = fps
+            self._streaming = True
+            self._connected_at = time.monotonic()
+        self._ever_connected = True
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._capture_loop, name=f"camera-{self.name}", daemon=True)
+        self._thread.start()
+
+    def disconnect(self, timeout_s: float = 2.0) -> None:
+        """Stop the capture thread and close the source. The last frame stays available."""
+        thread = self._thread
+        if thread is None:
+            return
+        self._stop.set()
+        # The loop notices the stop flag after the current read; closing first could pull a
+        # device out from under a read in progress.
+        thread.join(timeout_s)
+        try:
+            self._source.close()
+        finally:
+            if thread.is_alive():
+                thread.join(timeout_s)
+            self._thread = None
+            with self._cond:
+                self._streaming = False
+                self._cond.notify_all()
+
+    def __enter__(self) -> Camera:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.disconnect()
+
+    # ------------------------------------------------------------------ capture thread
+    def _capture_loop(self) -> None:
+        source = self._source
+        while not self._stop.is_set():
+            try:
+                image = source.read()
+            except Exception as exc:  # an unplugged device must not take the process down
+                self._end_stream(f"{type(exc).__name__}: {exc}")
+                return
+            t_capture = time.monotonic()
+            if image is None:
+                if not self._stop.is_set():
+                    self._end_stream("end of stream: the source returned no frame (unplugged?)")
+                return
+            image = np.asarray(image)
+            if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+                self._end_stream(f"source returned a {image.dtype} array of shape {image.shape}, expected HxWx3 uint8")
+                return
+            image.flags.writeable = False  # shared with every consumer: nobody may draw on it
+            with self._cond:
+                if not self._latest_was_read:
+                    self._overwritten_unread += 1
+                self._latest = CameraFrame(image=image, t_monotonic=t_capture, index=self._frames)
+                self._latest_was_read = False
+                self._frames += 1
+                self._capture_times.append(t_capture)
+                horizon = t_capture - self.config.fps_window_s
+                while self._capture_times and self._capture_times[0] < horizon:
+                    self._capture_times.popleft()
+                self._cond.notify_all()
+
+    def _end_stream(self, reason: str) -> None:
+        with self._cond:
+            self._ended = True
+            self._streaming = False
+            self._last_error = reason
+            self._cond.notify_all()
+
+    # ------------------------------------------------------------------ consumers
+    def latest(self) -> CameraFrame | None:
+        """The newest frame (None before the first one). After an unplug it keeps returning the last
+        frame; its `t_monotonic` tells how old it is."""
+        with self._cond:
+            self._latest_was_read = True
+            return self._latest
+
+    def wait_for_frame(self, after_index: int = -1, timeout: float | None = None) -> CameraFrame | None:
+        """Block until a frame with `index > after_index` exists and return the newest one. Returns None
+        on timeout, or at once when the stream has ended and no such frame will come."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._cond:
+            while self._latest is None or self._latest.index <= after_index:
+                if not self._streaming:
+                    return None
+                remaining = None if deadline is None else deadline - time.monotonic()
+                if remaining is not None and remaining <= 0:
+                    return None
+                self._cond.wait(remaining)
+            self._latest_was_read = True
+            return self._latest
+
+    def stats(self) -> CameraStats:
+        now = time.monotonic()
+        with self._cond:
+            times = [t for t in self._capture_times if t >= now - self.config.fps_window_s]
+            achieved = (len(times) - 1) / (times[-1] - times[0]) if len(times) >= 2 and times[-1] > times[0] else 0.0
+            age = None if self._latest is None else now - self._latest.t_monotonic
+            stale = age is None or age > self.config.stale_after_s
+            skipped = int(getattr(self._source, "frames_skipped", 0) or 0)
+            if self._ended:
+                status = STATUS_UNPLUGGED
+            elif not self._streaming:
+                status = STATUS_DISCONNECTED
+            elif self._latest is None:
+                status = STATUS_STALE if now - self._connected_at > self.config.stale_after_s else STATUS_STARTING
+            else:
+                status = STATUS_STALE if stale else STATUS_STREAMING
+            return CameraStats(
+                frames=self._frames,
+                achieved_fps=float(achieved),
+                dropped=skipped + self._overwritten_unread,
+                stale=stale,
+                connected=self._streaming,
+                last_error=self._last_error,
+                status=status,
+                skipped_by_source=skipped,
+                overwritten_unread=self._overwritten_unread,
+                latest_age_s=age,
+                fps_requested=float(self.config.fps),
+                fps_obtained=self._fps_obtained,
+            )
