@@ -1,0 +1,139 @@
+"""Writes the standardized (ISR) copies in a background process.
+
+The copy is built from the raw dataset on disk, so the recording process keeps flat memory and
+a crash of either process loses nothing: what is pending is derived from the two datasets
+(raw episodes not yet in the isr dataset) and completed at the next start-up. The worker runs
+at a lower CPU priority so the 30 Hz control tick keeps its deadlines on a small machine.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import os
+import queue
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+from app.config import ISRSettings
+
+log = logging.getLogger(__name__)
+
+_SYNC = "sync"
+_STOP = "stop"
+
+
+@dataclass
+class CopyProgress:
+    episode_index: int
+    frames_done: int
+    frames_total: int
+
+
+def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, fps_hint: int, vcodec: str,
+                 encoder_threads: int, crf: int, gripper_max_m: float, requests, events) -> None:
+    try:
+        os.nice(10)
+    except OSError:
+        pass
+    from app.standardize import complete_pending, isr_selector_from_settings
+
+    selector = isr_selector_from_settings(isr, gripper_max_m=gripper_max_m)
+    while True:
+        msg = requests.get()
+        if msg == _STOP:
+            return
+        # Coalesce bursts of sync requests: one pass completes everything pending. A stop
+        # queued behind them still lets that pass run first.
+        stop_after = False
+        try:
+            while True:
+                stop_after = stop_after or requests.get_nowait() == _STOP
+        except queue.Empty:
+            pass
+        try:
+            def progress(episode_index: int, done: int, total: int) -> None:
+                events.put(("progress", episode_index, done, total))
+
+            for result in complete_pending(Path(raw_dir), Path(isr_dir), selector, vcodec=vcodec,
+                                           encoder_threads=encoder_threads, crf=crf,
+                                           progress=progress):
+                events.put(("done", result.episode_index, result.kept, result.total))
+        except Exception as exc:  # noqa: BLE001 - reported to the session
+            events.put(("error", None, f"{type(exc).__name__}: {exc}"))
+        events.put(("idle",))
+        if stop_after:
+            return
+
+
+class StandardizedCopyWorker:
+    """Front end in the recording process; the work happens in a spawned child process."""
+
+    def __init__(self, raw_dir: Path, isr_dir: Path, isr: ISRSettings, *, fps: int, vcodec: str,
+                 encoder_threads: int, crf: int, gripper_max_m: float):
+        ctx = mp.get_context("spawn")
+        self._requests = ctx.Queue()
+        self._events = ctx.Queue()
+        self._process = ctx.Process(
+            target=_worker_main, name="isr-copy",
+            args=(str(raw_dir), str(isr_dir), isr, fps, vcodec, encoder_threads, crf, gripper_max_m,
+                  self._requests, self._events),
+            daemon=True)
+        self._lock = threading.Lock()
+        self.progress: CopyProgress | None = None
+        self.errors: list[str] = []
+        self.completed: list[tuple[int, int, int]] = []  # (episode, kept, total)
+        self._outstanding = 0  # sync requests not yet answered by an "idle" event
+
+    def start(self) -> None:
+        self._process.start()
+
+    def request_sync(self) -> None:
+        with self._lock:
+            self._outstanding += 1
+        self._requests.put(_SYNC)
+
+    def poll(self) -> list[tuple]:
+        """Drains worker events; call from any thread (cheap, never blocks)."""
+        out = []
+        while True:
+            try:
+                event = self._events.get_nowait()
+            except queue.Empty:
+                break
+            except (EOFError, OSError):
+                break
+            out.append(event)
+            with self._lock:
+                kind = event[0]
+                if kind == "progress":
+                    self.progress = CopyProgress(event[1], event[2], event[3])
+                elif kind == "done":
+                    self.completed.append((event[1], event[2], event[3]))
+                    self.progress = None
+                elif kind == "error":
+                    self.errors.append(event[2])
+                elif kind == "idle":
+                    self._outstanding = 0
+                    self.progress = None
+        return out
+
+    @property
+    def busy(self) -> bool:
+        with self._lock:
+            return self._outstanding > 0
+
+    @property
+    def alive(self) -> bool:
+        return self._process.is_alive()
+
+    def stop(self, *, wait: bool = True, timeout: float | None = None) -> None:
+        """With ``wait`` the pending copies finish first (the application never exits with one pending)."""
+        self._requests.put(_STOP)
+        if wait:
+            self._process.join(timeout)
+        if self._process.is_alive():
+            self._process.terminate()
+            self._process.join(5)
+        self.poll()

@@ -1,0 +1,142 @@
+"""The raw-dataset writer thread: frames in, saved episodes out, never on the control tick.
+
+The control tick only puts frames on a bounded queue. This thread opens one LeRobot writer
+session per episode (a crash costs only the episode in progress), feeds the streaming video
+encoders, and saves or discards on request. A full queue means the writer cannot keep up; the
+episode is aborted with a clear message rather than recorded with holes.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from app.datasets import EpisodeDatasetWriter
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class EpisodeOutcome:
+    kind: str  # "saved" | "discarded" | "failed"
+    episode_index: int | None
+    length: int
+    message: str = ""
+    save_latency_s: float = 0.0  # save requested -> writer ready for the next episode
+    timing: dict | None = None
+
+
+class _Begin:
+    def __init__(self, task: str):
+        self.task = task
+
+
+class _End:
+    def __init__(self, save: bool, requested_at: float, reason: str, timing: dict | None):
+        self.save = save
+        self.requested_at = requested_at
+        self.reason = reason
+        self.timing = timing
+
+
+_STOP = object()
+
+
+class RecorderThread:
+    """Owns the raw dataset writer; commands are processed strictly in order."""
+
+    def __init__(self, raw_dir: Path, *, fps: int, features: dict, robot_type: str,
+                 vcodec: str, encoder_threads: int, crf: int,
+                 on_outcome: Callable[[EpisodeOutcome], None], max_queued_frames: int = 120):
+        self.raw_dir = raw_dir
+        self.writer_kwargs = dict(fps=fps, features=features, robot_type=robot_type, vcodec=vcodec,
+                                  encoder_threads=encoder_threads, crf=crf)
+        self.on_outcome = on_outcome
+        self.frames: queue.Queue = queue.Queue(maxsize=max_queued_frames)
+        self._thread = threading.Thread(target=self._run, name="raw-writer", daemon=True)
+        self._writer: EpisodeDatasetWriter | None = None
+        self._failed_message: str | None = None
+        self._frames_in_episode = 0
+        self.busy = threading.Event()  # set while an episode is open or being saved
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self, timeout: float = 30.0) -> None:
+        self.frames.put(_STOP)
+        self._thread.join(timeout)
+
+    # ------------------------------------------------------------------ producer side (tick)
+    def begin(self, task: str) -> None:
+        self.busy.set()
+        self.frames.put(_Begin(task))
+
+    def add(self, frame: dict) -> bool:
+        """False when the queue is full: the writer is behind and the episode must be aborted."""
+        try:
+            self.frames.put_nowait(frame)
+            return True
+        except queue.Full:
+            return False
+
+    def end(self, *, save: bool, reason: str = "", timing: dict | None = None) -> None:
+        self.frames.put(_End(save, time.monotonic(), reason, timing))
+
+    # ------------------------------------------------------------------ writer side
+    def _run(self) -> None:
+        while True:
+            item = self.frames.get()
+            if item is _STOP:
+                if self._writer is not None:
+                    self._finish(_End(False, time.monotonic(), "shutdown", None))
+                return
+            try:
+                if isinstance(item, _Begin):
+                    self._open(item.task)
+                elif isinstance(item, _End):
+                    self._finish(item)
+                elif self._failed_message is None and self._writer is not None:
+                    item["task"] = self._task
+                    self._writer.add_frame(item)
+                    self._frames_in_episode += 1
+            except Exception as exc:  # noqa: BLE001 - reported to the session, never fatal
+                log.exception("raw writer failed")
+                self._failed_message = f"{type(exc).__name__}: {exc}"
+
+    def _open(self, task: str) -> None:
+        self._task = task
+        self._failed_message = None
+        self._frames_in_episode = 0
+        self._writer = EpisodeDatasetWriter(self.raw_dir, **self.writer_kwargs)
+        self._writer.open()
+
+    def _finish(self, end: _End) -> None:
+        writer, self._writer = self._writer, None
+        length = self._frames_in_episode
+        try:
+            if writer is None:
+                outcome = EpisodeOutcome("failed", None, 0, self._failed_message or "no episode open")
+            elif self._failed_message is not None or not end.save or length == 0:
+                writer.discard()
+                if self._failed_message is not None:
+                    outcome = EpisodeOutcome("failed", None, length, self._failed_message)
+                else:
+                    msg = end.reason or ("empty episode" if end.save else "discarded")
+                    outcome = EpisodeOutcome("discarded", None, length, msg)
+            else:
+                saved = writer.save()
+                outcome = EpisodeOutcome("saved", saved.episode_index, saved.length,
+                                         save_latency_s=time.monotonic() - end.requested_at,
+                                         timing=end.timing)
+        except Exception as exc:  # noqa: BLE001
+            log.exception("saving the episode failed")
+            outcome = EpisodeOutcome("failed", None, length, f"{type(exc).__name__}: {exc}")
+        self._failed_message = None
+        if self.frames.empty():
+            self.busy.clear()
+        self.on_outcome(outcome)

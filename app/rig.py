@@ -1,0 +1,174 @@
+"""Builds the devices a config describes: the real rig, or the simulated one.
+
+The simulated rig replaces only the devices. The application talks to the same driver classes
+either way: ``AliciaD`` opens the simulator's pseudo-terminal, ``Piper`` joins the simulator's
+python-can virtual bus, and each ``Camera`` reads a rendered frame source.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from app.config import RigConfig
+from app.mapping import JointMapping
+from drivers.alicia_d import AliciaD, AliciaDConfig
+from drivers.cameras import Camera, CameraConfig
+from drivers.piper import Piper, PiperConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class SimulatedDevices:
+    """What stands in for the hardware on the simulated rig, and the operator moving it."""
+
+    leader: object
+    follower: object
+    operator: object
+    scene: object
+    clock_start: float
+    time_scale: float
+    camera_sources: dict = field(default_factory=dict)
+
+    def operator_time(self, now: float | None = None) -> float:
+        return ((time.monotonic() if now is None else now) - self.clock_start) * self.time_scale
+
+    def stop(self) -> None:
+        for device in (self.leader, self.follower):
+            try:
+                device.stop()
+            except Exception:  # noqa: BLE001 - best effort on shutdown
+                log.exception("stopping %s", type(device).__name__)
+
+
+class Rig:
+    """The leader, the follower and the cameras of one configuration."""
+
+    def __init__(self, config: RigConfig):
+        self.config = config
+        self.mapping = JointMapping(config.mapping, config.gripper)
+        self.sim: SimulatedDevices | None = None
+        self.leader: AliciaD | None = None
+        self.follower: Piper | None = None
+        self.cameras: dict[str, Camera] = {}
+        self.connected = False
+
+    # ------------------------------------------------------------------ simulated devices
+    def _start_simulation(self) -> dict:
+        from sim_drivers.alicia_d import LeaderPose, SimAliciaD
+        from sim_drivers.camera import SimCameraSource, SimScene
+        from sim_drivers.operator import SyntheticOperator
+        from sim_drivers.piper import SimPiper
+
+        cfg = self.config
+        operator = SyntheticOperator(styles=cfg.operator.styles, seed=cfg.operator.seed,
+                                     idle_s=cfg.operator.idle_s)
+        follower_sim = SimPiper(channel=cfg.follower.channel, interface="virtual")
+        follower_sim.start()
+        mapping = self.mapping
+        clock_start = time.monotonic()
+        scale = cfg.operator.time_scale
+
+        def leader_pose() -> LeaderPose:
+            sample = operator.sample((time.monotonic() - clock_start) * scale)
+            return LeaderPose(joints_rad=mapping.leader_joints(sample.joints_rad),
+                              gripper=float(sample.gripper),
+                              left_button=bool(sample.left_button),
+                              right_button=bool(sample.right_button))
+
+        leader_sim = SimAliciaD(leader_pose)
+        leader_sim.start()
+        scene = SimScene()
+
+        def arm_pose() -> tuple[np.ndarray, float]:
+            return follower_sim.joints_rad, follower_sim.gripper_m
+
+        sources = {
+            cam.name: SimCameraSource(view=cam.name if cam.name in ("front", "wrist") else "front",
+                                      pose_source=arm_pose, scene=scene,
+                                      width=cam.width, height=cam.height, fps=cam.fps)
+            for cam in cfg.cameras
+        }
+        self.sim = SimulatedDevices(leader=leader_sim, follower=follower_sim, operator=operator,
+                                    scene=scene, clock_start=clock_start, time_scale=scale,
+                                    camera_sources=sources)
+        return sources
+
+    # ------------------------------------------------------------------ lifecycle
+    def connect(self, *, follower_only: bool = False) -> None:
+        """Connects every device; ``follower_only`` for replay, which needs no leader or camera."""
+        cfg = self.config
+        sources: dict = {}
+        try:
+            if cfg.simulated:
+                sources = self._start_simulation()
+            if not follower_only:
+                leader_port = self.sim.leader.port if cfg.simulated else cfg.leader.port
+                self.leader = AliciaD(AliciaDConfig(port=leader_port, baudrate=cfg.leader.baudrate,
+                                                    poll_hz=cfg.leader.poll_hz,
+                                                    protocol=cfg.leader.protocol))
+                self.leader.connect()
+            self.follower = Piper(PiperConfig(
+                interface=cfg.follower.interface, channel=cfg.follower.channel,
+                speed_percent=cfg.follower.speed_percent, mit_mode=cfg.follower.mit_mode,
+                feedback_timeout_s=cfg.follower.feedback_timeout_s,
+                enable_timeout_s=cfg.follower.enable_timeout_s,
+                gripper_effort_nm=cfg.follower.gripper_effort_nm,
+                gripper_max_m=cfg.gripper.stroke_max_m,
+            ))
+            self.follower.connect()
+            self.follower.enable()
+            for cam in ([] if follower_only else cfg.cameras):
+                camera = Camera(CameraConfig(name=cam.name, backend=cam.backend, width=cam.width,
+                                             height=cam.height, fps=cam.fps, device=cam.device,
+                                             serial=cam.serial),
+                                source=sources.get(cam.name))
+                camera.connect()
+                self.cameras[cam.name] = camera
+        except BaseException:
+            self.disconnect()
+            raise
+        self.connected = True
+
+    def disconnect(self) -> None:
+        for camera in self.cameras.values():
+            try:
+                camera.disconnect()
+            except Exception:  # noqa: BLE001
+                log.exception("disconnecting camera")
+        self.cameras = {}
+        for device in (self.follower, self.leader):
+            if device is None:
+                continue
+            try:
+                device.disconnect()
+            except Exception:  # noqa: BLE001
+                log.exception("disconnecting %s", type(device).__name__)
+        self.follower = None
+        self.leader = None
+        if self.sim is not None:
+            self.sim.stop()
+            self.sim = None
+        self.connected = False
+
+    def __enter__(self) -> "Rig":
+        self.connect()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.disconnect()
+
+    def describe(self) -> dict:
+        """Firmware and serial numbers read at connect, for logs and the TUI."""
+        out: dict = {"simulated": self.config.simulated}
+        if self.leader is not None:
+            info = self.leader.info
+            out["leader"] = {"serial": info.serial, "firmware": info.firmware, "protocol": info.protocol}
+        if self.follower is not None:
+            out["follower"] = {"firmware": self.follower.firmware, "channel": self.config.follower.channel}
+        out["cameras"] = list(self.cameras)
+        return out

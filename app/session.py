@@ -1,0 +1,590 @@
+"""The recording session: the 30 Hz control tick, its safety rules and the episode lifecycle.
+
+One object serves the headless daemon, the TUI and the tests. Commands (start, save, discard,
+engage, e-stop, ...) are queued from any thread and applied at the start of the next tick, so
+all state changes happen on the control thread and the tick is the only writer of session state.
+
+A tick, with absolute deadlines (``next += period``):
+  latest leader sample -> mapping -> clamp + rate limit -> follower command
+  -> follower state + latest camera frames -> while recording, exactly one dataset frame.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import queue
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from app.config import RigConfig
+from app.features import build_features, ROBOT_TYPE
+from app.isr_worker import StandardizedCopyWorker
+from app.mapping import EngageRamp, SafetyFilter
+from app.recorder import EpisodeOutcome, RecorderThread
+from app.rig import Rig
+from app.timing import EpisodeTiming
+
+log = logging.getLogger(__name__)
+
+
+class State(str, enum.Enum):
+    DISCONNECTED = "disconnected"
+    IDLE = "idle"
+    ENGAGING = "engaging"
+    TELEOP = "teleop"
+    RECORDING = "recording"
+    SAVING = "saving"
+    ESTOP = "estop"
+
+
+# Commands accepted by ``Session.command``.
+COMMANDS = ("start", "save", "discard", "toggle", "engage", "disengage", "estop", "reset", "stop_loop")
+
+
+@dataclass
+class EpisodeRecord:
+    """What the session knows of one episode of this run (the TUI's episode list)."""
+
+    number: int  # 1-based within this run
+    started_at: float
+    state: str = "recording"  # recording | saving | saved | discarded | failed | aborted
+    episode_index: int | None = None
+    frames: int = 0
+    duration_s: float = 0.0
+    isr_frames: int | None = None
+    message: str = ""
+    save_latency_s: float | None = None
+    timing: dict | None = None
+
+    @property
+    def kept_ratio(self) -> float | None:
+        if self.isr_frames is None or not self.frames:
+            return None
+        return self.isr_frames / self.frames
+
+
+@dataclass
+class Snapshot:
+    """A consistent view for displays and the control socket's status command."""
+
+    state: str
+    task: str
+    episode_elapsed_s: float
+    leader_joints: np.ndarray | None
+    leader_gripper: float | None
+    leader_age_s: float | None
+    follower_joints: np.ndarray | None
+    follower_gripper: float | None
+    follower_age_s: float | None
+    command_joints: np.ndarray | None
+    command_gripper: float | None
+    loop_hz: float
+    period_error_p99_ms: float
+    overruns: int
+    saved_episodes: int
+    isr_pending: int
+    isr_progress: tuple[int, int, int] | None
+    episodes: list[EpisodeRecord]
+    messages: list[str]
+    ready: bool  # nothing pending: no open episode, no save in flight, no standardized copy due
+
+
+class Session:
+    def __init__(self, config: RigConfig, rig: Rig | None = None, *, clock=time.monotonic):
+        self.config = config
+        self.rig = rig or Rig(config)
+        self.clock = clock
+        self.safety = SafetyFilter(config.safety, config.gripper)
+        self.mapping = self.rig.mapping
+        self.state = State.DISCONNECTED
+        self._commands: queue.Queue = queue.Queue()
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._outcomes: queue.Queue = queue.Queue()
+        self.messages: deque[str] = deque(maxlen=50)
+        self.episodes: list[EpisodeRecord] = []
+        self.saved_count = 0
+        self.last_command: np.ndarray | None = None
+        self.last_command_gripper = 0.0
+        self._ramp: EngageRamp | None = None
+        self._record_after_engage = False
+        self._timing: EpisodeTiming | None = None
+        self._episode: EpisodeRecord | None = None
+        self._saves_in_flight = 0
+        self._leader = None
+        self._follower = None
+        self._recent_periods: deque[float] = deque(maxlen=300)
+        self._recent_errors: deque[float] = deque(maxlen=300)
+        self._overruns_total = 0
+        self._realtime_offset_ns = time.time_ns() - time.monotonic_ns()
+        self.features = build_features(tuple(c.name for c in config.cameras),
+                                       height=config.cameras[0].height if config.cameras else 480,
+                                       width=config.cameras[0].width if config.cameras else 640)
+        self.recorder: RecorderThread | None = None
+        self.copier: StandardizedCopyWorker | None = None
+        self._on_saved_callbacks: list = []
+        self._pending_records: deque[EpisodeRecord] = deque()  # ended, outcome not yet known
+        self._estop_requested = threading.Event()
+        self._kinematics = None
+
+    # ------------------------------------------------------------------ lifecycle
+    def open(self) -> None:
+        """Repairs the datasets, starts the writers and connects the rig."""
+        self.open_writers()
+        self.connect()
+
+    def open_writers(self) -> None:
+        from app.datasets import repair_dataset
+
+        cfg = self.config
+        for directory in (cfg.raw_dir, cfg.isr_dir):
+            if directory.exists():
+                report = repair_dataset(directory)
+                if report.changed:
+                    self._say(f"repaired {report}")
+        self.recorder = RecorderThread(
+            cfg.raw_dir, fps=cfg.fps, features=self.features, robot_type=ROBOT_TYPE,
+            vcodec=cfg.dataset.video_codec, encoder_threads=cfg.dataset.encoder_threads,
+            crf=cfg.dataset.crf, on_outcome=self._outcomes.put)
+        self.recorder.start()
+        self.copier = StandardizedCopyWorker(
+            cfg.raw_dir, cfg.isr_dir, cfg.isr, fps=cfg.fps, vcodec=cfg.dataset.video_codec,
+            encoder_threads=cfg.dataset.encoder_threads, crf=cfg.dataset.crf,
+            gripper_max_m=cfg.gripper.stroke_max_m)
+        self.copier.start()
+        if cfg.raw_dir.exists():
+            self.copier.request_sync()  # completes any copy a crash left pending
+
+    def connect(self) -> None:
+        """Connects the rig; the follower holds where it stands until engaged."""
+        from isr.kinematics import PiperKinematics
+
+        self._kinematics = PiperKinematics()
+        if not self.rig.connected:
+            self.rig.connect()
+        state = self.rig.follower.state()
+        self.last_command = np.asarray(state.joints_rad, dtype=np.float64).copy()
+        self.last_command_gripper = float(state.gripper_m)
+        self.state = State.IDLE
+        self._say(f"connected: {self.rig.describe()}")
+
+    def start_loop(self) -> None:
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._loop, name="control-tick", daemon=True)
+        self._thread.start()
+
+    def stop_loop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+            self._thread = None
+
+    def close(self, *, save_in_progress: bool = True, wait_for_copies: bool = True) -> None:
+        """Ends the episode in progress, waits for saves and the standardized copies, disconnects."""
+        if self.state in (State.RECORDING,):
+            self.command("save" if save_in_progress else "discard")
+            self._wait_for(lambda: self.state != State.RECORDING, 5.0)
+        self._wait_for(lambda: self._saves_in_flight == 0 and self._episode is None, 60.0)
+        self.stop_loop()
+        self._drain_outcomes()
+        if self.recorder is not None:
+            self.recorder.stop()
+            self._drain_outcomes()
+        if self.copier is not None:
+            if wait_for_copies:
+                self.copier.request_sync()
+            self.copier.stop(wait=wait_for_copies)
+            self._apply_copier_events([])
+        self.rig.disconnect()
+        self.state = State.DISCONNECTED
+
+    def _wait_for(self, predicate, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            if time.monotonic() > deadline:
+                return False
+            if self._thread is None:
+                self._drain_outcomes()
+            time.sleep(0.01)
+        return True
+
+    # ------------------------------------------------------------------ commands (any thread)
+    def command(self, name: str, **kwargs) -> None:
+        if name not in COMMANDS:
+            raise ValueError(f"unknown command {name!r}; allowed: {', '.join(COMMANDS)}")
+        if name == "estop":
+            # The stop frame goes out now, from the caller's thread; the tick applies the state
+            # change and sends no further motion command once the flag is set.
+            self._estop_requested.set()
+            self._send_estop()
+            return
+        self._commands.put((name, kwargs))
+
+    def set_task(self, task: str) -> None:
+        if not task.strip():
+            raise ValueError("the task description must not be empty")
+        with self._lock:
+            self.config = _replace_task(self.config, task.strip())
+
+    def on_saved(self, callback) -> None:
+        self._on_saved_callbacks.append(callback)
+
+    # ------------------------------------------------------------------ the control tick
+    def _loop(self) -> None:
+        period = self.config.period_s
+        next_deadline = self.clock() + period
+        last_tick = None
+        while not self._stop.is_set():
+            now = self.clock()
+            delay = next_deadline - now
+            if delay > 0:
+                time.sleep(delay)
+            now = self.clock()
+            error = now - next_deadline
+            overran = error > period
+            if overran:
+                # Missed deadlines are not made up with a burst of ticks: skip to the next slot.
+                missed = int(error // period)
+                next_deadline += missed * period
+                self._overruns_total += 1
+            next_deadline += period
+            if last_tick is not None:
+                self._recent_periods.append(now - last_tick)
+            last_tick = now
+            self._recent_errors.append(error)
+            try:
+                self.tick(now, error, overran)
+            except Exception as exc:  # noqa: BLE001 - the loop survives and reports
+                log.exception("control tick failed")
+                self._say(f"control tick error: {type(exc).__name__}: {exc}")
+
+    def tick(self, now: float, period_error_s: float = 0.0, overran: bool = False) -> None:
+        """One control tick. Public so tests can drive the session with a fake clock."""
+        cfg = self.config
+        self._drain_outcomes()
+        if self.copier is not None:
+            self._apply_copier_events(self.copier.poll())
+        leader = self.rig.leader.latest()
+        follower = self.rig.follower.state()
+        self._leader, self._follower = leader, follower
+        presses = self.rig.leader.pop_right_presses()
+        for _ in range(presses):
+            self._commands.put(("toggle", {}))
+        if self._estop_requested.is_set():
+            self._enter_estop()
+        self._apply_commands(now, follower)
+
+        leader_age = (now - leader.t_monotonic) if leader is not None else float("inf")
+        leader_live = leader is not None and leader_age <= cfg.leader.stale_after_s
+        if leader_live and cfg.leader.require_deadman and not leader.left_button:
+            leader_live = False
+
+        if self.state == State.ESTOP or self.state == State.DISCONNECTED:
+            return
+        target, target_gripper = self.last_command, self.last_command_gripper
+        if leader_live and self.state in (State.ENGAGING, State.TELEOP, State.RECORDING, State.SAVING):
+            mapped = self.mapping.follower_joints(leader.joints_rad)
+            mapped_gripper = self.mapping.follower_gripper(leader.gripper)
+            if self.state == State.ENGAGING:
+                target, target_gripper = self._ramp.target(mapped, mapped_gripper, now)
+            else:
+                target, target_gripper = mapped, mapped_gripper
+        # A stale leader (or an idle session) holds: target = the previous command.
+        command, gripper, _report = self.safety.apply(target, target_gripper, self.last_command,
+                                                      self.last_command_gripper)
+        if self._estop_requested.is_set():
+            self._enter_estop()
+            return
+        self.rig.follower.command(command, gripper)
+        self.last_command, self.last_command_gripper = command, gripper
+
+        if self.state == State.ENGAGING and leader_live and self._ramp.finished(now):
+            mapped = self.mapping.follower_joints(leader.joints_rad)
+            mapped = np.clip(mapped, self.safety.lo, self.safety.hi)
+            if np.max(np.abs(command - mapped)) <= cfg.safety.engage_tolerance_rad:
+                self.state = State.TELEOP
+                self._say("engaged: the follower tracks the leader")
+                if self._record_after_engage:
+                    self._record_after_engage = False
+                    self._begin_episode(now)
+
+        if self.state == State.RECORDING:
+            self._record_frame(now, period_error_s, overran, leader_age, follower, command, gripper)
+
+    def _record_frame(self, now, period_error_s, overran, leader_age, follower, command, gripper) -> None:
+        cfg = self.config
+        if follower.stale:
+            self._abort_episode(f"follower feedback lost ({follower.stale_reason}); episode aborted")
+            return
+        frame: dict = {}
+        times = [self._to_realtime_ns(now), self._to_realtime_ns(follower.t_monotonic)]
+        for cam in cfg.cameras:
+            latest = self.rig.cameras[cam.name].latest()
+            age = (now - latest.t_monotonic) if latest is not None else float("inf")
+            if latest is None or age > cam.stale_after_s:
+                self._abort_episode(f"camera {cam.name!r} is stale (frame age {age:.2f} s); episode "
+                                    "aborted — check its cable and connection")
+                return
+            frame[f"observation.images.{cam.name}"] = latest.image
+            times.append(self._to_realtime_ns(latest.t_monotonic))
+            self._timing.add_camera(cam.name, age, latest.index)
+        state = np.empty(7, dtype=np.float32)
+        state[:6] = follower.joints_rad
+        state[6] = follower.gripper_m
+        action = np.empty(7, dtype=np.float32)
+        action[:6] = command
+        action[6] = gripper
+        frame["observation.state"] = state
+        frame["action"] = action
+        frame["observation.ee_pos"] = self._kinematics.ee_positions(
+            np.asarray(follower.joints_rad, dtype=np.float64)[None, :])[0].astype(np.float32)
+        frame["capture_time_ns"] = np.asarray(times, dtype=np.int64)
+        if not self.recorder.add(frame):
+            self._abort_episode("the dataset writer fell behind (queue full); episode aborted — "
+                                "lower the camera resolution or use a faster codec")
+            return
+        self._timing.add_tick(period_error_s, overran, leader_age, now - follower.t_monotonic, now)
+        self._episode.frames += 1
+        self._episode.duration_s = self._timing.duration_s
+
+    # ------------------------------------------------------------------ state changes (tick thread)
+    def _apply_commands(self, now: float, follower) -> None:
+        while True:
+            try:
+                name, _kwargs = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            if name == "toggle":
+                name = "save" if self.state == State.RECORDING else "start"
+            if name == "reset":
+                self._reset(follower)
+            elif self.state == State.ESTOP:
+                self._say(f"{name!r} ignored: emergency stop is active — reset first")
+            elif name == "engage":
+                self._engage(now, follower)
+            elif name == "disengage":
+                if self.state == State.RECORDING:
+                    self._end_episode(save=False, reason="disengaged while recording")
+                if self.state in (State.ENGAGING, State.TELEOP, State.SAVING):
+                    self.state = State.IDLE
+                    self._say("disengaged: the follower holds its pose")
+            elif name == "start":
+                if self.state in (State.TELEOP, State.SAVING):
+                    self._begin_episode(now)
+                elif self.state in (State.IDLE, State.ENGAGING):
+                    self._record_after_engage = True
+                    if self.state == State.IDLE:
+                        self._engage(now, follower)
+                elif self.state == State.RECORDING:
+                    self._say("already recording")
+            elif name == "save":
+                if self.state == State.RECORDING:
+                    self._end_episode(save=True)
+                else:
+                    self._say("nothing to save: not recording")
+            elif name == "discard":
+                if self.state == State.RECORDING:
+                    self._end_episode(save=False, reason="discarded by the operator")
+                else:
+                    self._say("nothing to discard: not recording")
+            elif name == "stop_loop":
+                self._stop.set()
+
+    def _engage(self, now: float, follower) -> None:
+        if self.state not in (State.IDLE,):
+            return
+        if follower.stale:
+            self._say(f"cannot engage: follower feedback is stale ({follower.stale_reason})")
+            return
+        start = np.asarray(follower.joints_rad, dtype=np.float64)
+        self.last_command = np.clip(start, self.safety.lo, self.safety.hi)
+        self.last_command_gripper = float(follower.gripper_m)
+        self._ramp = EngageRamp(self.last_command, self.last_command_gripper,
+                                self.config.safety.engage_ramp_s, now)
+        self.state = State.ENGAGING
+        self._say("engaging: ramping the follower to the leader's pose")
+
+    def _begin_episode(self, now: float) -> None:
+        self._timing = EpisodeTiming(self.config.period_s)
+        self._episode = EpisodeRecord(number=len(self.episodes) + 1, started_at=now)
+        self.episodes.append(self._episode)
+        self.recorder.begin(self.config.task)
+        self.state = State.RECORDING
+        self._say(f"recording episode {self._episode.number}")
+
+    def _end_episode(self, *, save: bool, reason: str = "") -> None:
+        record = self._episode
+        timing = self._timing.summary() if self._timing is not None else None
+        record.timing = timing
+        record.state = "saving" if save else "discarded"
+        if not save:
+            record.message = reason
+        self._saves_in_flight += 1
+        self.recorder.end(save=save, reason=reason, timing=timing)
+        self._pending_records.append(record)
+        self._episode = None
+        self._timing = None
+        self.state = State.SAVING if save else State.TELEOP
+        self._say(f"episode {record.number}: {'saving' if save else reason}")
+
+    def _abort_episode(self, message: str) -> None:
+        log.warning(message)
+        if self._episode is not None:
+            record = self._episode
+            self._end_episode(save=False, reason=message)
+            record.state = "aborted"
+        self._say(message)
+
+    def _send_estop(self) -> None:
+        try:
+            if self.rig.follower is not None:
+                self.rig.follower.emergency_stop()
+        except Exception as exc:  # noqa: BLE001 - the state still becomes e-stop
+            log.exception("sending the emergency stop failed")
+            self._say(f"emergency stop frame could not be sent: {exc}")
+
+    def _enter_estop(self) -> None:
+        """Tick thread: the in-progress episode is discarded (its end is not a demonstration)."""
+        self._estop_requested.clear()
+        if self.state == State.ESTOP:
+            return
+        if self.state == State.RECORDING and self._episode is not None:
+            record = self._episode
+            self._end_episode(save=False, reason="emergency stop")
+            record.state = "aborted"
+        self._ramp = None
+        self._record_after_engage = False
+        self.state = State.ESTOP
+        self._say("EMERGENCY STOP: the follower is stopped; reset to continue")
+
+    def _reset(self, follower) -> None:
+        if self.state != State.ESTOP:
+            self._say("reset ignored: no emergency stop is active")
+            return
+        try:
+            self.rig.follower.recover()
+        except Exception as exc:  # noqa: BLE001
+            self._say(f"follower recovery failed: {type(exc).__name__}: {exc}")
+            return
+        state = self.rig.follower.state()
+        self.last_command = np.clip(np.asarray(state.joints_rad, dtype=np.float64), self.safety.lo, self.safety.hi)
+        self.last_command_gripper = float(state.gripper_m)
+        self.state = State.IDLE
+        self._say("emergency stop cleared: the follower is enabled and holds; engage to continue")
+
+    # ------------------------------------------------------------------ results from other threads
+    def _drain_outcomes(self) -> None:
+        while True:
+            try:
+                outcome: EpisodeOutcome = self._outcomes.get_nowait()
+            except queue.Empty:
+                return
+            self._saves_in_flight = max(0, self._saves_in_flight - 1)
+            record = self._pending_records.popleft() if self._pending_records else None
+            if self.state == State.SAVING and self._saves_in_flight == 0:
+                self.state = State.TELEOP
+            if record is None:
+                continue
+            if outcome.kind == "saved":
+                record.state = "saved"
+                record.episode_index = outcome.episode_index
+                record.frames = outcome.length
+                record.save_latency_s = outcome.save_latency_s
+                self.saved_count += 1
+                self._say(f"episode {record.number} saved as index {outcome.episode_index} "
+                          f"({outcome.length} frames, {outcome.save_latency_s:.2f} s)")
+                self._write_timing(outcome)
+                if self.copier is not None:
+                    self.copier.request_sync()
+                for callback in self._on_saved_callbacks:
+                    callback(record)
+            elif outcome.kind == "failed":
+                record.state = "failed"
+                record.message = outcome.message
+                self._say(f"episode {record.number} could not be saved: {outcome.message}")
+            elif record.state != "aborted":
+                record.state = "discarded"
+
+    def _apply_copier_events(self, _events) -> None:
+        if self.copier is None:
+            return
+        self.copier.poll()
+        by_index = {r.episode_index: r for r in self.episodes if r.episode_index is not None}
+        for episode_index, kept, _total in self.copier.completed:
+            if episode_index in by_index:
+                by_index[episode_index].isr_frames = kept
+        while self.copier.errors:
+            self._say(f"standardized copy failed: {self.copier.errors.pop(0)}")
+
+    def _write_timing(self, outcome: EpisodeOutcome) -> None:
+        from app.episode_log import record_episode_timing
+
+        try:
+            record_episode_timing(self.config.raw_dir, outcome.episode_index, outcome.timing or {},
+                                  save_latency_s=outcome.save_latency_s)
+        except OSError as exc:
+            self._say(f"could not write the timing figures of episode {outcome.episode_index}: {exc}")
+
+    # ------------------------------------------------------------------ views
+    def _to_realtime_ns(self, monotonic_s: float) -> int:
+        return int(monotonic_s * 1e9) + self._realtime_offset_ns
+
+    def _say(self, message: str) -> None:
+        log.info(message)
+        self.messages.append(message)
+
+    @property
+    def isr_pending(self) -> int:
+        """Saved raw episodes of this run whose standardized copy is not written yet."""
+        done = {e for e, _k, _t in (self.copier.completed if self.copier else [])}
+        pending = sum(1 for r in self.episodes if r.state == "saved" and r.episode_index not in done)
+        if self.copier is not None and self.copier.busy:
+            pending = max(pending, 1)
+        return pending
+
+    @property
+    def ready(self) -> bool:
+        return (self._episode is None and self._saves_in_flight == 0 and self.isr_pending == 0
+                and self.state not in (State.RECORDING, State.SAVING))
+
+    def snapshot(self) -> Snapshot:
+        leader, follower = self._leader, self._follower
+        now = self.clock()
+        periods = list(self._recent_periods)
+        errors = list(self._recent_errors)
+        progress = self.copier.progress if self.copier is not None else None
+        return Snapshot(
+            state=self.state.value,
+            task=self.config.task,
+            episode_elapsed_s=(now - self._episode.started_at) if self._episode is not None else 0.0,
+            leader_joints=None if leader is None else np.asarray(leader.joints_rad),
+            leader_gripper=None if leader is None else leader.gripper,
+            leader_age_s=None if leader is None else now - leader.t_monotonic,
+            follower_joints=None if follower is None else np.asarray(follower.joints_rad),
+            follower_gripper=None if follower is None else follower.gripper_m,
+            follower_age_s=None if follower is None else follower.feedback_age_s,
+            command_joints=None if self.last_command is None else self.last_command.copy(),
+            command_gripper=self.last_command_gripper,
+            loop_hz=(1.0 / float(np.mean(periods))) if periods else 0.0,
+            period_error_p99_ms=float(np.percentile(np.abs(errors), 99) * 1e3) if errors else 0.0,
+            overruns=self._overruns_total,
+            saved_episodes=self.saved_count,
+            isr_pending=self.isr_pending,
+            isr_progress=None if progress is None else (progress.episode_index, progress.frames_done,
+                                                        progress.frames_total),
+            episodes=list(self.episodes),
+            messages=list(self.messages),
+            ready=self.ready,
+        )
+
+
+def _replace_task(config: RigConfig, task: str) -> RigConfig:
+    from dataclasses import replace
+
+    return replace(config, task=task)
