@@ -191,9 +191,10 @@ class Camera:
         if thread is None:
             return
         self._stop.set()
-        # The loop notices the stop flag after the current read; closing first could pull a
-        # device out from under a read in progress.
-        thread.join(timeout_s)
+        # The loop notices the stop flag after the current read (a frame period at most on a live
+        # device); closing first would pull the device out from under that read. A source that
+        # delivers nothing is closed anyway after a few periods, which unblocks its read.
+        thread.join(min(timeout_s, max(3.0 / float(self.config.fps), 0.25)))
         try:
             self._source.close()
         finally:
