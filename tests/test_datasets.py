@@ -1,0 +1,292 @@
+"""Writing raw episodes: sessions per episode, resume checks, integrity checks, full disk."""
+
+from __future__ import annotations
+
+import errno
+import os
+import shutil
+import subprocess
+import uuid
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+from app.datasets import (  # noqa: E402
+    DatasetIntegrityError,
+    DatasetMismatchError,
+    DiskFullError,
+    EpisodeDatasetWriter,
+    committed_episodes,
+    count_video_frames,
+    episode_count,
+    read_info,
+    repair_dataset,
+    video_file_path,
+    video_window,
+)
+from app.features import ROBOT_TYPE, build_features, isr_features  # noqa: E402
+
+FPS = 30
+H, W = 48, 64
+CAMS = ("front", "wrist")
+
+
+def grey_level(i: int) -> int:
+    """Per-frame image brightness, 8 levels apart so lossy video still tells frames apart."""
+    return (8 * i) % 256
+
+
+def make_frame(i: int, episode: int, *, task: str = "pick the cube", h: int = H, w: int = W) -> dict:
+    image = np.full((h, w, 3), grey_level(i), dtype=np.uint8)
+    return {
+        "observation.state": np.array([episode, i, 0, 0, 0, 0, 0.001 * i], dtype=np.float32),
+        "action": np.array([episode, i, 1, 1, 1, 1, 0.002 * i], dtype=np.float32),
+        "observation.images.front": image,
+        "observation.images.wrist": 255 - image,
+        "observation.ee_pos": np.array([0.3, 0.01 * i, 0.2], dtype=np.float32),
+        "capture_time_ns": np.array([1_700_000_000_000_000_000 + i * 33_333_333 + k for k in range(4)], dtype=np.int64),
+        "task": task,
+    }
+
+
+def record(writer: EpisodeDatasetWriter, n_frames: int, *, save: bool = True, task: str = "pick the cube"):
+    index = writer.open()
+    for i in range(n_frames):
+        writer.add_frame(make_frame(i, index, task=task))
+    return writer.save() if save else writer.discard()
+
+
+def new_writer(root, **kw) -> EpisodeDatasetWriter:
+    kw.setdefault("fps", FPS)
+    kw.setdefault("features", build_features(CAMS, H, W))
+    return EpisodeDatasetWriter(root, **kw)
+
+
+def load(root):
+    from lerobot.datasets import LeRobotDataset
+
+    return LeRobotDataset("local/test", root=root, video_backend="pyav")
+
+
+# ── features ────────────────────────────────────────────────────────────────────────────
+
+
+def test_features_schema():
+    features = build_features()
+    assert features["observation.state"]["names"] == [*(f"joint_{i}" for i in range(1, 7)), "gripper"]
+    assert features["action"]["shape"] == (7,)
+    assert features["observation.images.front"] == {
+        "dtype": "video",
+        "shape": (480, 640, 3),
+        "names": ["height", "width", "channels"],
+    }
+    assert features["observation.ee_pos"]["names"] == ["x", "y", "z"]
+    assert features["capture_time_ns"] == {"dtype": "int64", "shape": (4,), "names": ["tick", "follower", "front", "wrist"]}
+    isr = isr_features(features)
+    assert isr["source_frame_index"] == {"dtype": "int64", "shape": (1,), "names": None}
+    assert "source_frame_index" not in features
+    with pytest.raises(ValueError):
+        build_features(("front", "front"))
+    with pytest.raises(ValueError):
+        build_features(("a/b",))
+
+
+# ── writing, discarding, resuming ───────────────────────────────────────────────────────
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """Episodes 0 (30 frames), a discarded one, 1 (30), then a fresh writer adds 2 (40)."""
+    root = tmp_path_factory.mktemp("rec") / "raw"
+    writer = new_writer(root)
+    saved = [record(writer, 30)]
+    assert record(writer, 12, save=False) is None
+    saved.append(record(writer, 30, task="stack the cubes"))
+    fresh = new_writer(root)
+    saved.append(record(fresh, 40))
+    assert not fresh.last_repair.changed
+    return root, saved
+
+
+def test_saved_episodes_report_index_length_and_video_frames(recorded):
+    _, saved = recorded
+    assert [s.episode_index for s in saved] == [0, 1, 2]
+    assert [s.length for s in saved] == [30, 30, 40]
+    for s in saved:
+        assert s.video_frames == {"observation.images.front": s.length, "observation.images.wrist": s.length}
+    assert saved[1].tasks == ("stack the cubes",)
+
+
+def test_dataset_loads_offline_with_right_lengths_and_contents(recorded):
+    root, _ = recorded
+    ds = load(root)
+    assert ds.num_episodes == 3
+    assert len(ds) == 100
+    assert list(ds.meta.episodes["length"]) == [30, 30, 40]
+    assert ds.meta.robot_type == ROBOT_TYPE
+    for global_index, (episode, i) in {0: (0, 0), 29: (0, 29), 30: (1, 0), 75: (2, 15), 99: (2, 39)}.items():
+        item = ds[global_index]
+        assert int(item["episode_index"]) == episode and int(item["frame_index"]) == i
+        np.testing.assert_allclose(item["observation.state"].numpy()[:2], [episode, i])
+        np.testing.assert_allclose(item["timestamp"].item(), i / FPS, atol=1e-6)
+        front = item["observation.images.front"].numpy() * 255
+        assert abs(front.mean() - grey_level(i)) < 3
+        assert int(item["capture_time_ns"][0]) == 1_700_000_000_000_000_000 + i * 33_333_333
+    assert ds[30]["task"] == "stack the cubes"
+    info = read_info(root)
+    for row in committed_episodes(root):
+        for key in ("observation.images.front", "observation.images.wrist"):
+            n = count_video_frames(video_file_path(root, info, row, key), *video_window(row, key), FPS)
+            assert n == row["length"]
+
+
+def test_no_leftovers_after_discard(recorded):
+    root, _ = recorded
+    assert not (root / "images").exists()
+    assert not [p for p in root.iterdir() if p.name.startswith("tmp")]
+    assert repair_dataset(root).actions == []
+
+
+# ── resume checks ───────────────────────────────────────────────────────────────────────
+
+
+@pytest.mark.parametrize(
+    ("change", "expected"),
+    [
+        ({"fps": 15}, "fps: dataset has 30, writer uses 15"),
+        ({"robot_type": "so100"}, "robot type: dataset has 'piper', writer uses 'so100'"),
+        ({"features": build_features(("front",), H, W)}, "features the writer does not record: ['observation.images.wrist']"),
+        ({"features": build_features(CAMS, 96, 128)}, "'observation.images.front' shape"),
+        ({"features": isr_features(build_features(CAMS, H, W))}, "features not in the dataset: ['source_frame_index']"),
+    ],
+)
+def test_resume_refuses_a_dataset_recorded_differently(recorded, change, expected):
+    root, _ = recorded
+    writer = new_writer(root, **change)
+    with pytest.raises(DatasetMismatchError) as err:
+        writer.open()
+    assert expected in str(err.value)
+    assert not writer.is_open
+
+
+# ── integrity ───────────────────────────────────────────────────────────────────────────
+
+
+def test_video_shorter_than_rows_is_caught_and_rolled_back(tmp_path, monkeypatch):
+    from lerobot.datasets.video_utils import StreamingVideoEncoder
+
+    root = tmp_path / "raw"
+    writer = new_writer(root)
+    record(writer, 20)
+
+    original = StreamingVideoEncoder.feed_frame
+    fed = {"n": 0}
+
+    def lose_one_frame_silently(self, video_key, image):
+        fed["n"] += 1
+        if fed["n"] == 7:  # what a frame dropped behind lerobot's back looks like on disk
+            return
+        original(self, video_key, image)
+
+    monkeypatch.setattr(StreamingVideoEncoder, "feed_frame", lose_one_frame_silently)
+    with pytest.raises(DatasetIntegrityError, match=r"observation.images.front video has 19 frames .* != 20 rows"):
+        record(writer, 20)
+    monkeypatch.undo()
+
+    assert episode_count(root) == 1
+    assert load(root).num_episodes == 1
+    assert record(writer, 20).episode_index == 1
+
+
+def test_frames_dropped_by_the_encoder_are_refused(tmp_path):
+    root = tmp_path / "raw"
+    writer = new_writer(root)
+    writer.open()
+    for i in range(5):
+        writer.add_frame(make_frame(i, 0))
+    writer._streaming_encoder()._dropped_frames["observation.images.wrist"] = 2
+    with pytest.raises(DatasetIntegrityError, match="dropped"):
+        writer.save()
+    assert episode_count(root) == 0
+    assert not writer.is_open
+
+
+def test_add_frame_leaves_the_callers_frame_alone(tmp_path):
+    writer = new_writer(tmp_path / "raw")
+    writer.open()
+    frame = make_frame(0, 0)
+    writer.add_frame(frame)
+    assert frame["task"] == "pick the cube"
+    writer.discard()
+
+
+# ── full disk ───────────────────────────────────────────────────────────────────────────
+
+
+def test_disk_full_inside_save_rolls_back_the_episode(tmp_path, monkeypatch):
+    from lerobot.datasets.dataset_writer import DatasetWriter
+
+    root = tmp_path / "raw"
+    writer = new_writer(root)
+    record(writer, 20)
+    record(writer, 20)
+
+    original = DatasetWriter._save_episode_data
+
+    def write_then_fill_the_disk(self, buffer):
+        original(self, buffer)  # the row group reaches the file, as when the disk fills mid-save
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(DatasetWriter, "_save_episode_data", write_then_fill_the_disk)
+    with pytest.raises(DiskFullError) as err:
+        record(writer, 20)
+    message = str(err.value)
+    assert "disk full" in message and "rolled back" in message and "2 earlier episode(s) are intact" in message
+    monkeypatch.undo()
+
+    assert not writer.is_open
+    assert repair_dataset(root).actions == []
+    assert load(root).num_episodes == 2
+    assert record(writer, 20).episode_index == 2
+    assert len(load(root)) == 60
+
+
+def _mount_tmpfs(path, size: str) -> bool:
+    if os.geteuid() != 0 or shutil.which("mount") is None:
+        return False
+    path.mkdir(parents=True, exist_ok=True)
+    result = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True)
+    return result.returncode == 0
+
+
+def test_real_full_disk_on_a_small_tmpfs(tmp_path):
+    mount_point = tmp_path / f"small-disk-{uuid.uuid4().hex[:6]}"
+    if not _mount_tmpfs(mount_point, "2m"):
+        pytest.skip("cannot mount a 2 MB tmpfs here (needs root and mount permission)")
+    try:
+        root = mount_point / "raw"
+        writer = new_writer(root, features=build_features(CAMS, 120, 160))
+        rng = np.random.default_rng(0)
+        saved = 0
+        with pytest.raises(DiskFullError, match="disk full"):
+            for _ in range(50):
+                writer.open()
+                for i in range(30):
+                    frame = make_frame(i, saved, h=120, w=160)
+                    noise = rng.integers(0, 256, (120, 160, 3), dtype=np.uint8)  # incompressible
+                    frame["observation.images.front"] = noise
+                    frame["observation.images.wrist"] = noise
+                    writer.add_frame(frame)
+                writer.save()
+                saved += 1
+        writer.discard()
+        assert saved >= 1, "the disk should hold at least one episode"
+        repair_dataset(root)
+        assert episode_count(root) == saved
+        ds = load(root)
+        assert ds.num_episodes == saved and len(ds) == 30 * saved
+        ds[len(ds) - 1]  # the last finished episode decodes
+    finally:
+        subprocess.run(["umount", "-l", str(mount_point)], check=False)
