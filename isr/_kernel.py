@@ -13,12 +13,16 @@ Scanning k downward from i−1, a candidate is taken when `value <= best`, so am
 smallest k wins (the reference's "strict < scanning upward").
 
 Pruning (exact). S is a prefix sum of non-negative terms, so it is non-decreasing, and every float
-operation above is monotone; hence for every k' ≤ k, once q = λ_acc·(S[i] − S[k]) − d_target ≥ 0,
-    value(k') ≥ M[k] + q·q        with M[k] = min_{j ≤ k} C[j]  (≥ 0, the method notes use 0),
-in floating point as well. The scan stops only when that bound is strictly greater than the best value
-found, so no candidate that could win or tie is skipped. The prefix minimum makes the window about one
-or two kept segments long instead of growing with the accumulated cost C[i]. With λ_acc = 0 there is no
-bound; `max_span` then limits k to i − max_span (a banded DP: approximate).
+operation above is monotone; hence for k' ≤ k, once q(k) = λ_acc·(S[i] − S[k]) − d_target ≥ 0,
+    value(k') ≥ C[k'] + q(k)·q(k) ≥ q(k)·q(k)
+in floating point as well (the bound of the method notes, C ≥ 0). Since C[0] = 0 that bound alone needs
+q(k)² > best ≈ C[i], and C[i] grows along the trajectory, so the scanned window would grow like
+sqrt(C[i]). The kernel therefore also keeps the minimum of C per block of BLOCK frames: for k' in the
+block of k, value(k') ≥ blockmin + q(k)²; for k' in an earlier block b, value(k') ≥ blockmin[b] + q(top_b)²
+with top_b the block's last frame. The scan stops only when every one of these bounds is strictly
+greater than the best value found (earlier blocks are checked until q(top_b)² alone exceeds it), so no
+candidate that could win or tie is skipped, and the window stays about one or two kept segments long.
+With λ_acc = 0 there is no bound; `max_span` then limits k to i − max_span (a banded DP: approximate).
 """
 
 from __future__ import annotations
@@ -60,6 +64,23 @@ def segment_info(positions, prefix, lambda_vel, lambda_acc, quats, lambda_rot, k
     return info
 
 
+BLOCK = 32
+
+
+@njit(cache=True)
+def _earlier_blocks_exceed(block_min, prefix, s_i, lambda_acc, d_target, first_block, best):
+    """True when every k' in blocks first_block, first_block−1, …, 0 has value > best (see module doc)."""
+    for b in range(first_block, -1, -1):
+        top = (b + 1) * BLOCK - 1
+        q = lambda_acc * (s_i - prefix[top]) - d_target
+        q2 = q * q
+        if q2 > best:
+            return True  # this and every earlier block: block_min >= 0 and q only grows
+        if block_min[b] + q2 <= best:
+            return False
+    return True
+
+
 @njit(cache=True)
 def isr_dp(positions, prefix, lambda_vel, lambda_acc, d_target, quats, lambda_rot, lowest_k, max_span):
     """Optimal costs C, back-pointers prev and the number of (k, i) pairs evaluated.
@@ -73,12 +94,12 @@ def isr_dp(positions, prefix, lambda_vel, lambda_acc, d_target, quats, lambda_ro
     prune = lambda_acc > 0.0
     cost = np.empty(n)
     prev = np.full(n, -1, dtype=np.int64)
-    prefix_min = np.empty(n)
+    block_min = np.full(n // BLOCK + 1, np.inf)
     evaluated = 0
     if n == 0:
         return cost, prev, evaluated
     cost[0] = 0.0
-    prefix_min[0] = 0.0
+    block_min[0] = 0.0
     for i in range(1, n):
         lo = lowest_k[i]
         if max_span > 0 and i - max_span > lo:
@@ -90,8 +111,12 @@ def isr_dp(positions, prefix, lambda_vel, lambda_acc, d_target, quats, lambda_ro
             acc = lambda_acc * (s_i - prefix[k])
             if prune:
                 q = acc - d_target
-                if q >= 0.0 and prefix_min[k] + q * q > best:
-                    break
+                if q >= 0.0:
+                    b = k // BLOCK
+                    if block_min[b] + q * q > best and _earlier_blocks_exceed(
+                        block_min, prefix, s_i, lambda_acc, d_target, b - 1, best
+                    ):
+                        break
             squared = 0.0
             for d in range(n_dims):
                 diff = positions[i, d] - positions[k, d]
@@ -107,7 +132,9 @@ def isr_dp(positions, prefix, lambda_vel, lambda_acc, d_target, quats, lambda_ro
                 best_k = k
         cost[i] = best
         prev[i] = best_k
-        prefix_min[i] = min(prefix_min[i - 1], best)
+        b_i = i // BLOCK
+        if best < block_min[b_i]:
+            block_min[b_i] = best
     return cost, prev, evaluated
 
 

@@ -192,6 +192,8 @@ def test_pure_dp_matches_oracle(traj, params):
     expected, expected_cost = oracle_dp(p, oracle_prefix(p, t), params)
     assert result.indices.tolist() == expected
     assert result.cost == expected_cost
+    if len(p) >= 1:
+        assert vectorized_oracle(np.asarray(p), oracle_prefix(p, t), params) == expected
     if len(p) >= 2:
         assert result.indices[0] == 0 and result.indices[-1] == len(p) - 1
 
@@ -334,3 +336,49 @@ def test_long_pausy_trajectories_match_oracle(seed, n, params):
     result = resample(p, t, params=params, keyframes=None)
     expected, _ = oracle_dp(p, oracle_prefix(p, t), params)
     assert result.indices.tolist() == expected
+
+
+def vectorized_oracle(p, S, params):
+    """The same double loop with the inner loop over k in numpy (element-wise IEEE operations in the same
+    order, first minimum by np.argmin), fast enough for thousands of frames."""
+    n = len(p)
+    C = np.zeros(n)
+    prev = np.full(n, -1)
+    for i in range(1, n):
+        diff = p[i] - p[:i]
+        squared = diff[:, 0] * diff[:, 0]
+        for d in range(1, p.shape[1]):
+            squared = squared + diff[:, d] * diff[:, d]
+        r = (params.lambda_vel * np.sqrt(squared) + params.lambda_acc * (S[i] - S[:i])) - params.d_target
+        values = C[:i] + r * r
+        prev[i] = int(np.argmin(values))
+        C[i] = values[prev[i]]
+    path = [n - 1]
+    while path[-1] != 0:
+        path.append(int(prev[path[-1]]))
+    return path[::-1]
+
+
+@settings(max_examples=8, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    n=st.integers(800, 2500),
+    grid=st.booleans(),
+    params=st.builds(
+        ISRParams,
+        d_target=st.sampled_from([0.05, 0.02, 0.1]),
+        lambda_vel=st.sampled_from([1.0, 0.3]),
+        lambda_acc=st.sampled_from([0.01, 0.03, 1e-3]),
+    ),
+)
+def test_thousands_of_frames_match_vectorized_oracle(seed, n, grid, params):
+    # Many kernel blocks: exercises the block-minimum pruning far from frame 0.
+    rng = np.random.default_rng(seed)
+    moving = rng.random((n, 1)) < 0.5
+    if grid:
+        p = np.cumsum(rng.integers(-1, 2, (n, 3)) * moving, axis=0) * 0.004
+    else:
+        p = np.cumsum(rng.normal(0, 0.006, (n, 3)) * moving, axis=0)
+    t = np.arange(n) / 30.0
+    result = resample(p, t, params=params, keyframes=None)
+    assert result.indices.tolist() == vectorized_oracle(p, oracle_prefix(p, t), params)
