@@ -61,6 +61,8 @@ class _Faults:
     bitflip_anywhere: bool = False
     truncations: int = 0
     silent_until: float = 0.0
+    raw_override: tuple[int, ...] = ()
+    raw_override_count: int = 0
 
 
 class SimAliciaD:
@@ -193,7 +195,9 @@ class SimAliciaD:
         * ``inject("bitflip", count=1, anywhere=False)``: flip one random bit in each of
           the next ``count`` frames (in the payload/check, or anywhere with ``anywhere``);
         * ``inject("truncate", count=1)``: send only a random prefix of the next frames;
-        * ``inject("silence", seconds=0.5)``: ignore requests and stop streaming.
+        * ``inject("silence", seconds=0.5)``: ignore requests and stop streaming;
+        * ``inject("bad_raw", joints_raw=[...6 u16...], count=1)``: correctly framed replies
+          carrying these joint counts (e.g. > 4095), for the driver's plausibility checks.
         """
         with self._lock:
             if fault == "garbage":
@@ -204,11 +208,17 @@ class SimAliciaD:
                 self._faults.bitflip_anywhere = bool(kwargs.get("anywhere", False))
             elif fault == "truncate":
                 self._faults.truncations += int(kwargs.get("count", 1))
+            elif fault == "bad_raw":
+                values = tuple(int(v) for v in kwargs["joints_raw"])  # type: ignore[union-attr]
+                if len(values) != 6:
+                    raise ValueError(f"bad_raw needs 6 joint raws, got {len(values)}")
+                self._faults.raw_override = values
+                self._faults.raw_override_count += int(kwargs.get("count", 1))
             elif fault == "silence":
                 seconds = float(kwargs.get("seconds", 0.5))
                 self._faults.silent_until = max(self._faults.silent_until, time.monotonic() + seconds)
             else:
-                raise ValueError(f"unknown fault {fault!r}; use garbage, bitflip, truncate or silence")
+                raise ValueError(f"unknown fault {fault!r}; use garbage, bitflip, truncate, silence or bad_raw")
         self._wake()
 
     @property
@@ -220,7 +230,7 @@ class SimAliciaD:
         """Frames still to be corrupted plus garbage bytes still to be sent."""
         with self._lock:
             f = self._faults
-            return f.bitflips + f.truncations + len(f.garbage)
+            return f.bitflips + f.truncations + len(f.garbage) + f.raw_override_count
 
     def _apply_faults(self, frame: bytes) -> bytes:
         with self._lock:
@@ -267,13 +277,19 @@ class SimAliciaD:
                     self.last_error = f"pty read failed: {exc}"
                     break
                 if data:
-                    self._on_host_bytes(data)
+                    self._guarded(self._on_host_bytes, data)
             if streaming and time.monotonic() >= next_emit:
-                self._emit_legacy_stream()
+                self._guarded(self._emit_legacy_stream)
                 next_emit += period
                 now = time.monotonic()
                 if now - next_emit > period:  # fell behind: skip, do not burst
                     next_emit = now + period
+
+    def _guarded(self, handler: Callable[..., None], *args: bytes) -> None:
+        try:
+            handler(*args)
+        except Exception as exc:  # a bad fault/pose must not kill the device thread
+            self.last_error = f"{handler.__name__} failed: {type(exc).__name__}: {exc}"
 
     def _write(self, data: bytes) -> None:
         if self._master_fd is None:
@@ -370,9 +386,15 @@ class SimAliciaD:
         else:
             self.unknown_commands += 1
 
-    @staticmethod
-    def _status_reply(pose: LeaderPose) -> bytes:
-        joints_raw = [codec.rad_to_raw(float(q)) for q in pose.joints_rad]
+    def _joints_raw(self, pose: LeaderPose) -> list[int]:
+        with self._lock:
+            if self._faults.raw_override_count > 0:
+                self._faults.raw_override_count -= 1
+                return list(self._faults.raw_override)
+        return [codec.rad_to_raw(float(q)) for q in pose.joints_rad]
+
+    def _status_reply(self, pose: LeaderPose) -> bytes:
+        joints_raw = self._joints_raw(pose)
         gripper_raw = int(round(min(max(pose.gripper, 0.0), 1.0) * codec.GRIPPER_RAW_MAX))
         status = (codec.STATUS_RIGHT_BUTTON if pose.right_button else 0) | (
             codec.STATUS_LEFT_BUTTON if pose.left_button else 0
@@ -386,7 +408,7 @@ class SimAliciaD:
         if pose is None:
             return
         generation: Literal["g1", "g2"] = "g2" if self.protocol == "g2" else "g1"
-        joints_raw = [codec.rad_to_raw(float(q)) for q in pose.joints_rad]
+        joints_raw = self._joints_raw(pose)
         pot = codec.openness_to_legacy_pot(pose.gripper, self.legacy_gripper_closed_raw)
         self._send(codec.encode_legacy_joints(codec.legacy_servos_from_joints(joints_raw), generation=generation))
         self._send(

@@ -576,6 +576,8 @@ class LegacyGripperReport:
     left_button: bool
     right_button: bool
 
+    buttons_valid: bool = True
+
     def openness(self, closed_raw: int = LEGACY_GRIPPER_CLOSED_RAW_50MM) -> float:
         return legacy_pot_to_openness(self.pot_raw, closed_raw)
 
@@ -664,8 +666,10 @@ def decode_legacy_gripper(frame: Frame) -> LegacyGripperReport:
         generation=_legacy_generation(frame.cmd),
         range_raw=int.from_bytes(d[1:3], "little"),
         pot_raw=int.from_bytes(d[3:5], "little"),
-        left_button=bool(d[5]),
-        right_button=bool(d[6]),
+        left_button=d[5] == 1,
+        right_button=d[6] == 1,
+        # Key bytes are 0/1; anything else is corruption the 1-bit check cannot see.
+        buttons_valid=d[5] in (0, 1) and d[6] in (0, 1),
     )
 
 
@@ -757,7 +761,7 @@ def legacy_servos_from_joints(joints_raw: Sequence[int]) -> tuple[int, ...]:
     j = [int(v) for v in joints_raw]
     if len(j) != 6:
         raise ValueError(f"need 6 joint raws, got {len(j)}")
-    return (j[0], j[0], j[1], RAW_MAX - j[1], j[2], RAW_MAX - j[2], j[3], j[4], j[5])
+    return (j[0], j[0], j[1], max(RAW_MAX - j[1], 0), j[2], max(RAW_MAX - j[2], 0), j[3], j[4], j[5])
 
 
 def encode_legacy_joints(servos_raw: Sequence[int], *, generation: Literal["g1", "g2"] = "g2") -> bytes:

@@ -150,6 +150,7 @@ class LeaderStats:
     protocol: str | None
     polls: int
     frames: int
+    joint_frames: int
     samples: int
     check_failures: int
     footer_failures: int
@@ -242,6 +243,7 @@ class AliciaD:
         self._overheat = False
         self._polls = 0
         self._status_replies = 0
+        self._joint_frames = 0
         self._timeouts = 0
         self._decode_errors = 0
         self._error_frames = 0
@@ -353,6 +355,7 @@ class AliciaD:
                 protocol=None if self._info is None else self._info.protocol,
                 polls=self._polls,
                 frames=parser.frames,
+                joint_frames=self._joint_frames,
                 samples=self._seq,
                 check_failures=parser.check_failures,
                 footer_failures=parser.footer_failures,
@@ -655,8 +658,10 @@ class AliciaD:
                 continue
             if isinstance(message, codec.StatusReport):
                 self._status_replies += 1
+                self._joint_frames += 1
                 self._on_status(message, received_at)
             elif isinstance(message, codec.LegacyJointReport):
+                self._joint_frames += 1
                 self._on_legacy_joints(message, received_at)
             elif isinstance(message, codec.LegacyGripperReport):
                 self._on_legacy_gripper(message)
@@ -714,6 +719,9 @@ class AliciaD:
     def _on_legacy_gripper(self, report: codec.LegacyGripperReport) -> None:
         if report.pot_raw > codec.RAW_MAX:
             self._reject("gripper_raw_out_of_range")
+            return
+        if not report.buttons_valid:
+            self._reject("button_byte")
             return
         self._gripper = report.openness(self.config.legacy_gripper_closed_raw)
         self._update_buttons(report.left_button, report.right_button)
