@@ -168,6 +168,22 @@ def test_connect_twice_is_an_error_and_context_manager_disconnects():
     assert not camera.is_connected
 
 
+def test_connect_again_after_an_unplug_reopens_the_source():
+    source = ScriptedSource(2)
+    camera = Camera(CameraConfig(name="cam", backend="sim"), source=source)
+    camera.connect()
+    assert camera.wait_for_frame(after_index=1, timeout=5) is None
+    assert camera.stats().status == "unplugged" and source.closed is False
+    source.count = 4  # plugged back in, with more to give
+    camera.connect()
+    assert source.closed  # the dead stream was closed before re-opening
+    assert camera.wait_for_frame(after_index=1, timeout=5) is None
+    stats = camera.stats()
+    assert stats.frames == 2 and stats.status == "unplugged"
+    assert decode_frame_index(camera.latest().image) == 3
+    camera.disconnect()
+
+
 def test_frames_are_read_only_so_consumers_cannot_corrupt_each_other():
     camera = Camera(CameraConfig(name="cam", backend="sim"), source=ScriptedSource(1))
     camera.connect()

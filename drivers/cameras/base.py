@@ -165,9 +165,12 @@ class Camera:
         return self._fps_obtained
 
     def connect(self) -> None:
-        """Open the source and start the capture thread. Errors opening the device are raised here."""
+        """Open the source and start the capture thread. Errors opening the device are raised here.
+        After an unplug, connect() again re-opens the source (counters start afresh)."""
         if self._thread is not None:
-            raise CameraError(f"camera {self.name!r} is already connected")
+            if self._thread.is_alive():
+                raise CameraError(f"camera {self.name!r} is already connected")
+            self.disconnect()  # the stream ended (unplugged): close it before opening again
         with self._cond:
             self._reset_counters()
         try:
