@@ -449,32 +449,34 @@ class SimCameraSource:
             depth = float(painter.to_camera(box.position_m)[2])
             queue.append((depth, lambda box=box: painter.box(image, box)))
 
+        def add_segment(a, b, radius_m, color, edge_color=None):
+            def draw():
+                if edge_color is not None:  # a darker rim makes overlapping links readable
+                    painter.segment(image, a, b, radius_m + 0.004, edge_color)
+                painter.segment(image, a, b, radius_m, color)
+
+            queue.append((float(a[2] + b[2]) / 2, draw))
+
         links_cam = painter.to_camera(links)
         for a, b in zip(links_cam[:-2], links_cam[1:-1]):  # base → flange; the tool is the gripper
-            if np.linalg.norm(a - b) < 1e-6:
-                continue
-            depth = float((a[2] + b[2]) / 2)
-            queue.append((depth, lambda a=a, b=b: (painter.segment(image, a, b, LINK_RADIUS_M + 0.004, LINK_EDGE),
-                                                   painter.segment(image, a, b, LINK_RADIUS_M, LINK_COLOR))))
+            if np.linalg.norm(a - b) > 1e-6:
+                add_segment(a, b, LINK_RADIUS_M, LINK_COLOR, LINK_EDGE)
         for point in links_cam[1:7]:
-            queue.append((float(point[2]) - 0.01, lambda p=point: painter.disc(image, p, JOINT_RADIUS_M * 0.55, JOINT_COLOR)))
+            queue.append((float(point[2]) - 0.01,
+                          lambda p=point: painter.disc(image, p, JOINT_RADIUS_M * 0.55, JOINT_COLOR)))
 
         rotation, origin = flange[:3, :3], flange[:3, 3]
-        half = min(max(gripper_m, 0.0), 0.08) / 2 + FINGER_RADIUS_M
 
         def in_flange(x, y, z):
             return painter.to_camera(rotation @ np.array([x, y, z]) + origin)
 
-        palm_a, palm_b = in_flange(0, -0.045, PALM_Z_IN_FLANGE_M), in_flange(0, 0.045, PALM_Z_IN_FLANGE_M)
-        wrist = in_flange(0, 0, 0.0)
-        hub = in_flange(0, 0, PALM_Z_IN_FLANGE_M)
-        queue.append((float((wrist[2] + hub[2]) / 2), lambda: painter.segment(image, wrist, hub, 0.026, FINGER_COLOR)))
-        queue.append((float((palm_a[2] + palm_b[2]) / 2), lambda: painter.segment(image, palm_a, palm_b, 0.012, FINGER_COLOR)))
+        add_segment(in_flange(0, 0, 0.0), in_flange(0, 0, PALM_Z_IN_FLANGE_M), 0.026, FINGER_COLOR)
+        add_segment(in_flange(0, -0.045, PALM_Z_IN_FLANGE_M), in_flange(0, 0.045, PALM_Z_IN_FLANGE_M),
+                    0.012, FINGER_COLOR)
+        half = min(max(gripper_m, 0.0), 0.08) / 2 + FINGER_RADIUS_M  # fingers slide along flange y
         for side in (-1.0, 1.0):
-            base = in_flange(0, side * half, PALM_Z_IN_FLANGE_M)
-            tip = in_flange(0, side * half, FINGER_TIP_Z_IN_FLANGE_M)
-            queue.append((float((base[2] + tip[2]) / 2),
-                          lambda base=base, tip=tip: painter.segment(image, base, tip, FINGER_RADIUS_M, FINGER_COLOR)))
+            add_segment(in_flange(0, side * half, PALM_Z_IN_FLANGE_M),
+                        in_flange(0, side * half, FINGER_TIP_Z_IN_FLANGE_M), FINGER_RADIUS_M, FINGER_COLOR)
 
         for _, draw in sorted(queue, key=lambda item: -item[0]):
             draw()

@@ -357,7 +357,8 @@ class SyntheticOperator:
                                    grip_on_s=start_s - GRIP_ON_BEFORE_START_S, grip_off_s=end_s))
         self._cycle_begins.append(begin)
 
-    def _pose(self, xyz: np.ndarray, pitch: float, wrist: tuple[float, float], seed_q: np.ndarray, what: str) -> np.ndarray:
+    def _pose(self, xyz: np.ndarray, pitch: float, wrist: tuple[float, float], seed_q: np.ndarray,
+              what: str) -> np.ndarray:
         q = self._ik.solve(np.asarray(xyz, dtype=np.float64), pitch, wrist[0], wrist[1], seed_q)
         self._check_limits(q, what)
         return q
