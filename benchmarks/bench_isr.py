@@ -7,8 +7,9 @@ with smooth speed changes and 0.1 mm sensor noise. Parameters are the paper's (I
 - oracle: the straightforward double loop in Python (skipped above 2 000 frames: O(T²)).
 - kernel: isr.resample after warm-up (median of several runs; includes the numpy feature pass).
 - compile: first call in a fresh interpreter with an empty NUMBA_CACHE_DIR, minus a warm call.
-- memory: peak RSS increase of one resample call, in a fresh interpreter (numba's own arrays are not
-  visible to tracemalloc, so RSS is the honest figure), and the tracemalloc peak of the numpy part.
+- memory: peak RSS increase of one resample call in a fresh interpreter (peak mark reset through
+  /proc/self/clear_refs; numba's own arrays are invisible to tracemalloc), and the tracemalloc peak of
+  the numpy part.
 """
 
 from __future__ import annotations
@@ -108,22 +109,42 @@ print(json.dumps({{"import_s": t1 - t0, "first_call_s": t2 - t1, "warm_call_s": 
 """
 
 MEMORY_CODE = """
-import json, resource, sys, tracemalloc
+import json, sys, tracemalloc
 sys.path.insert(0, {repo!r})
-sys.path.insert(0, {bench_dir!r})
 import numpy as np
 import isr
-from bench_isr import human_like_trajectory
-isr.resample(*human_like_trajectory(217))
-p, t = human_like_trajectory({n}, seed=1)
-base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-tracemalloc.start()
+
+def status_kib(key):
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(key + ":"):
+                return int(line.split()[1])
+
+data = np.load({path!r})
+p, t = data["positions"], data["timestamps"]
+isr.resample(p[:217], t[:217])
+# Reset the peak-RSS mark (Linux >= 4.0) so import-time peaks do not hide the call's own peak.
+with open("/proc/self/clear_refs", "w") as f:
+    f.write("5")
+before = status_kib("VmRSS")
 r = isr.resample(p, t)
-_, peak = tracemalloc.get_traced_memory()
+peak = status_kib("VmHWM")
+tracemalloc.start()
+isr.resample(p, t)
+_, traced = tracemalloc.get_traced_memory()
 tracemalloc.stop()
-after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-print(json.dumps({{"rss_delta_kib": after - base, "tracemalloc_peak_b": peak}}))
+print(json.dumps({{"rss_delta_kib": peak - before, "tracemalloc_peak_b": traced}}))
 """
+
+
+def measure_memory(positions: np.ndarray, timestamps: np.ndarray) -> dict | None:
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "trajectory.npz")
+        np.savez(path, positions=positions, timestamps=timestamps)
+        try:
+            return _child(MEMORY_CODE.format(repo=str(REPO), path=path))
+        except (subprocess.CalledProcessError, OSError, ValueError):
+            return None
 
 
 def time_kernel(positions, timestamps, repeats: int) -> float:
@@ -165,7 +186,7 @@ def main() -> None:
             match = expected == result.indices.tolist()
         memory = None
         if not args.quick:
-            memory = _child(MEMORY_CODE.format(repo=str(REPO), bench_dir=str(Path(__file__).parent), n=n))
+            memory = measure_memory(positions, timestamps)
         rows.append((n, oracle_s, match, kernel_s, result.kept_ratio, uniform_ratio, evaluated / n, memory))
 
     print(f"ISR benchmark: human-like {FPS:.0f} Hz trajectories, ISRParams() = (d_target 0.05, λ_vel 1.0, "
@@ -187,6 +208,23 @@ def main() -> None:
               f"`import isr` {compile_info['import_s']:.2f} s).")
         print(f"First call with the on-disk numba cache (cache=True): {cached_info['first_call_s']:.2f} s.")
     print("\nTargets: T = 2 000 under 10 ms; T = 108 000 under 1 s; memory linear in T.")
+
+    # λ_acc = 0 has no pruning bound: the exact DP is O(T²); max_span bands it (approximate).
+    print("\nλ_acc = 0 (no pruning bound): exact full DP vs banded `max_span=90` (3 s at 30 Hz)\n")
+    print("| T | full DP (exact) | max_span=90 | same indices | kept ratio (full) |")
+    print("|---:|---:|---:|:---:|---:|")
+    no_acc = isr.ISRParams(lambda_acc=0.0)
+    for n in (2_000, 10_000) if args.quick else (2_000, 10_000, 30_000):
+        positions, timestamps = human_like_trajectory(n, seed=1)
+        isr.resample(positions[:50], timestamps[:50], params=no_acc, max_span=90)
+        start = time.perf_counter()
+        full = isr.resample(positions, timestamps, params=no_acc)
+        full_s = time.perf_counter() - start
+        start = time.perf_counter()
+        banded = isr.resample(positions, timestamps, params=no_acc, max_span=90)
+        banded_s = time.perf_counter() - start
+        same = "yes" if full.indices.tolist() == banded.indices.tolist() else "no"
+        print(f"| {n:,} | {full_s * 1e3:.1f} ms | {banded_s * 1e3:.2f} ms | {same} | {full.kept_ratio:.3f} |")
 
 
 if __name__ == "__main__":

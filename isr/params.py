@@ -24,9 +24,13 @@ class ISRParams:
     The first three fields are the paper's (defaults: Place&Cover / Place&Stack). The rest are options
     that are off by default, so `ISRParams()` reproduces the published method exactly:
 
-    - `rate_invariant`: sum `|a|·dt` instead of `|a|` (needs timestamps), so one `lambda_acc` serves any
-      frame rate. At a fixed rate f (Hz) the paper's weight is `lambda_acc_paper = lambda_acc / f`,
-      e.g. the paper's 0.01 at 30 Hz corresponds to `lambda_acc=0.3` here.
+    - `rate_invariant`: the acceleration term becomes `Σ_{m=k}^{i−1} |a_m|·dt_m` (needs timestamps), a
+      Riemann sum of ∫|a| dt over exactly t_k … t_i, which for smooth motion does not depend on the
+      frame rate; the paper's `Σ|a_m|` has ≈ f·(t_i − t_k) terms of the same size and so grows with f.
+      At a uniform rate f (dt = 1/f) the two are equal when `lambda_acc_paper = lambda_acc / f`, i.e.
+      `lambda_acc = f · lambda_acc_paper`: the paper's 0.01 at 30 Hz is `lambda_acc=0.3` here, and that
+      one value then behaves like 0.02 at 15 Hz and 0.005 at 60 Hz would in the paper's form. Sensor
+      noise is not rate-invariant either way (finite differences amplify it with f).
     - `lambda_rot`: weight (metres per radian) of the rotation angle between the two kept end-effector
       orientations; needs `orientations=` in `resample`.
     - `gripper_threshold`, `gripper_merge_gap`: the gripper rule's change threshold and cluster gap.

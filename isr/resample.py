@@ -8,7 +8,13 @@ sequential float64 accumulation, identical to a Python loop), the DP minimises
     Σ_segments (λ_vel·‖p_i − p_k‖ + λ_acc·(S[i] − S[k]) − d_target)²
 
 over subsets of frames that contain 0 and T−1. The chord is sqrt of the sum of squared coordinate
-differences in coordinate order; ties go to the smallest k. See isr/_kernel.py for the exact kernel.
+differences in coordinate order, the square is r·r, and ties go to the smallest k. See isr/_kernel.py
+for the exact kernel and its pruning proof.
+
+Bit-identity is with these operations, which the test oracle mirrors step by step. A port that
+computes the chord through a BLAS dot product (np.linalg.norm of one vector) or squares with libm
+pow (Python's `x ** 2`) can differ in the last bit of a cost, which changes an index only when two
+candidates tie to within one ulp.
 """
 
 from __future__ import annotations

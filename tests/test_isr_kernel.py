@@ -312,18 +312,20 @@ def test_exact_ties_take_the_smallest_k():
     assert resample(line, params=ISRParams(d_target=0.25, lambda_acc=0.0), keyframes=None).indices.tolist() == list(range(10))
 
 
-def test_pruning_makes_long_trajectories_cheap():
+def test_pruning_keeps_the_window_local():
     from isr.resample import prepare, solve
 
-    rng = np.random.default_rng(7)
-    n = 5000
-    p = np.cumsum(rng.normal(0, 0.004, (n, 3)) * (rng.random((n, 1)) < 0.6), axis=0)
-    prepared = prepare(p, np.arange(n) / 30)
-    result, evaluated = solve(prepared, ISRParams(), None)
-    frames_per_segment = n / result.n_kept
-    # Far below the n²/2 of the full DP: a small multiple of T × frames per kept segment.
-    assert evaluated < 50 * n * frames_per_segment
-    assert evaluated < n * n / 20
+    def pairs_per_frame(n):
+        rng = np.random.default_rng(7)
+        p = np.cumsum(rng.normal(0, 0.004, (n, 3)) * (rng.random((n, 1)) < 0.6), axis=0)
+        result, evaluated = solve(prepare(p, np.arange(n) / 30), ISRParams(), None)
+        return evaluated / n, n / result.n_kept
+
+    short, frames_per_segment = pairs_per_frame(2_000)
+    long, _ = pairs_per_frame(40_000)
+    # Work per frame is a few kept segments' worth and does not grow with T (the full DP: T/2).
+    assert short < 6 * frames_per_segment
+    assert long < 1.3 * short
 
 
 @settings(max_examples=12, deadline=None)
