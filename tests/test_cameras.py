@@ -184,6 +184,15 @@ def test_connect_again_after_an_unplug_reopens_the_source():
     camera.disconnect()
 
 
+def test_frames_of_the_wrong_shape_end_the_stream_with_a_reason():
+    camera = Camera(CameraConfig(name="cam", backend="sim", width=320, height=240), source=ScriptedSource(3))
+    camera.connect()
+    assert camera.wait_for_frame(timeout=5) is None
+    stats = camera.stats()
+    assert stats.status == "unplugged" and "(240, 320, 3)" in stats.last_error and stats.frames == 0
+    camera.disconnect()
+
+
 def test_frames_are_read_only_so_consumers_cannot_corrupt_each_other():
     camera = Camera(CameraConfig(name="cam", backend="sim"), source=ScriptedSource(1))
     camera.connect()

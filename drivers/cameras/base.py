@@ -230,8 +230,11 @@ class Camera:
                     self._end_stream("end of stream: the source returned no frame (unplugged?)")
                 return
             image = np.asarray(image)
-            if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-                self._end_stream(f"source returned a {image.dtype} array of shape {image.shape}, expected HxWx3 uint8")
+            expected = (self.config.height, self.config.width, 3)
+            if image.shape != expected or image.dtype != np.uint8:
+                # Recording a stream whose frames change shape would corrupt the dataset's video.
+                self._end_stream(f"source returned a {image.dtype} array of shape {image.shape}, "
+                                 f"expected {expected} uint8")
                 return
             image.flags.writeable = False  # shared with every consumer: nobody may draw on it
             with self._cond:
