@@ -394,6 +394,17 @@ def test_unplug_is_recorded_without_killing_the_thread(operator):
     assert not leader.is_connected
 
 
+def test_reconnects_when_the_port_fails_but_the_device_is_back(sim, operator):
+    with AliciaD(make_config(sim.port, reconnect_interval_s=0.05)) as leader:
+        wait_for_new_samples(leader, 5)
+        leader._serial.close()  # stand-in for the OS dropping the handle of a live device
+        wait_until(lambda: leader.stats().reconnects == 1, what="reconnect")
+        operator.set([0.03] * 6)
+        settle_on(leader, operator)
+        stats = leader.stats()
+        assert stats.port_errors >= 1 and stats.connected and "reconnected" in stats.last_error
+
+
 def test_keeps_working_after_a_mix_of_faults(leader, sim, operator):
     for fault, kwargs in [("garbage", {"n": 100}), ("bitflip", {"count": 5, "anywhere": True}),
                           ("truncate", {"count": 3}), ("garbage", {"n": 7}), ("silence", {"seconds": 0.05})]:

@@ -146,6 +146,21 @@ class LeaderSample:
 
 @dataclass(frozen=True)
 class LeaderStats:
+    """Counters since connect() plus timing over the last ``stats_window_s``.
+
+    Framing: ``frames`` accepted; ``check_failures`` / ``footer_failures`` /
+    ``malformed_frames`` (LEN too large, unknown legacy id) are rejected candidates, each
+    one a ``resyncs`` (one byte dropped); ``bytes_skipped`` are bytes before a header;
+    ``bytes_dropped`` = skipped + resyncs. ``joint_frames`` = ``samples`` +
+    joint-frame rejections; ``rejections`` names each plausibility reason
+    (``rejected_implausible`` is their sum). ``timeouts``: G3 polls with no status reply
+    before the next poll was due (device silent, corrupted reply, or host overloaded).
+    ``achieved_hz`` and ``interval_p50/p99_s`` come from the receipt times of accepted
+    samples; ``round_trip_*`` is poll write -> reply read; ``sample_age_s`` is now minus
+    the latest sample's receipt time, and ``stale`` means it exceeds ``stale_after_s``.
+    ``last_error`` describes the last serial problem (None while all is well).
+    """
+
     connected: bool
     protocol: str | None
     polls: int
