@@ -3,7 +3,8 @@
 The real `drivers.piper.Piper` runs against it unchanged. Behaviour mirrored from the protocol
 notes (section 5): feedback streams at the arm's rates whether or not motors are enabled; motion
 needs all six motors enabled and 0x151 = CAN command mode + MOVE J; joints track their targets
-with per-joint speed (scaled by the speed % byte) and acceleration limits; a target outside the
+like a servo with time constant `tracking_time_constant_s` (a constant lag on smooth targets),
+within per-joint speed (scaled by the speed % byte) and acceleration limits; a target outside the
 joint limits raises arm_status 4 with the joint's bit in 0x2A1 byte 6 and the joint stops at the
 limit; 0x150 01 latches an e-stop (motion stops, then a slow damped descent; targets ignored) and
 0x150 02 resets (ctrl_mode 0, all motors disabled, gravity-loaded joints fall toward rest).
@@ -144,6 +145,7 @@ class SimPiper:
         max_speed_rad_s: float | Sequence[float] = 3.0,
         max_accel_rad_s2: float | Sequence[float] = 10.0,
         gripper_speed_m_s: float = 0.1,
+        tracking_time_constant_s: float = 0.05,
         feedback_hz: float = 200.0,
         slow_feedback_divider: int = 5,  # 0x261-0x266 every 5th tick: 40 Hz at 200 Hz
         fall_speed_rad_s: float = 1.0,
@@ -162,8 +164,11 @@ class SimPiper:
         self._bus_kwargs = dict(bus_kwargs or {})
         self._vmax = _per_joint(max_speed_rad_s, "max_speed_rad_s")
         self._amax = _per_joint(max_accel_rad_s2, "max_accel_rad_s2")
-        if not (feedback_hz > 0 and slow_feedback_divider >= 1 and gripper_speed_m_s > 0):
-            raise ValueError("feedback_hz and gripper_speed_m_s must be > 0, slow_feedback_divider >= 1")
+        if not (feedback_hz > 0 and slow_feedback_divider >= 1 and gripper_speed_m_s > 0 and tracking_time_constant_s > 0):
+            raise ValueError(
+                "feedback_hz, gripper_speed_m_s and tracking_time_constant_s must be > 0, slow_feedback_divider >= 1"
+            )
+        self._tau = float(tracking_time_constant_s)
         self._period = 1.0 / feedback_hz
         self._slow_divider = int(slow_feedback_divider)
         self._gripper_speed = float(gripper_speed_m_s)
@@ -479,7 +484,9 @@ class SimPiper:
             if err == 0.0 and v == 0.0:
                 continue
             mag = abs(err)
-            v_wanted = math.copysign(min(vmax, math.sqrt(2.0 * a * mag), mag / dt), err)
+            # Servo-like: proportional (a constant lag of tau on smooth targets), capped by the speed
+            # limit and by the speed from which the acceleration limit can still stop at the goal.
+            v_wanted = math.copysign(min(vmax, mag / self._tau, math.sqrt(2.0 * a * mag), mag / dt), err)
             dv = min(max(v_wanted - v, -a * dt), a * dt)
             v += dv
             p += v * dt
@@ -560,11 +567,15 @@ class SimPiper:
         tick = 0
         while not self._stop.is_set():
             now = time.monotonic()
-            dt = min(now - last, 0.05)  # a stalled thread must not teleport the joints
+            elapsed = min(now - last, 0.5)
             last = now
+            # After a scheduling stall, catch up in tick-sized steps so simulated time stays real
+            # time without one big integration step.
+            substeps = max(1, math.ceil(elapsed / self._period - 0.5))
             with self._lock:
-                if dt > 0:
-                    self._step(dt)
+                if elapsed > 0:
+                    for _ in range(substeps):
+                        self._step(elapsed / substeps)
                 silent = now < self._silence_until
                 frames, error_frames = self._fill_frames(slow=tick % self._slow_divider == 0)
                 if silent:

@@ -265,6 +265,9 @@ class Piper:
         self.firmware = "unknown"
         self.hardware = "unknown"
         self.firmware_info: FirmwareInfo | None = None
+        # 0x159 code 0x01 enables the gripper by itself, so command() only sends it once enable()
+        # has succeeded; before that the gripper would move while the joints ignore targets.
+        self._gripper_code = codec.GRIPPER_DISABLE
         self._reset_store()
 
     # --- store --------------------------------------------------------------------------------
@@ -522,7 +525,9 @@ class Piper:
     def command(self, joints_rad: Sequence[float] | np.ndarray, gripper_m: float) -> bool:
         """Send one command cycle: 0x151 mode, 0x155-0x157 joints, 0x159 gripper.
 
-        Joints outside the limits are clamped (and counted); NaN/inf or a wrong shape raises
+        The gripper frame carries code 0x01 (enable) only after enable()/recover() succeeded, and
+        0x00 before that or after disable()/reset(). Joints outside the limits are clamped (and
+        counted); NaN/inf or a wrong shape raises
         ValueError and nothing is sent. Returns False if a frame could not be sent (unless
         `raise_on_send_error`, which raises PiperBusError).
         """
@@ -548,7 +553,7 @@ class Piper:
         frames = [
             self._mode_command,
             *codec.joint_target_frames(mdeg),
-            GripperCommand(codec.m_to_um(gripper_clamped), self._effort_mnm, codec.GRIPPER_ENABLE),
+            GripperCommand(codec.m_to_um(gripper_clamped), self._effort_mnm, self._gripper_code),
         ]
         ok = self._send_all(frames)
         if ok:
@@ -570,10 +575,12 @@ class Piper:
 
     def reset(self) -> None:
         """0x150 02: clears e-stop, mode and errors and REMOVES MOTOR POWER (the arm falls)."""
+        self._gripper_code = codec.GRIPPER_DISABLE
         self._send_critical(MotionCtrl1(codec.ESTOP_RESUME), "reset (0x150 02)")
 
     def disable(self) -> None:
         """0x471 07 01: disable all motors (the arm falls)."""
+        self._gripper_code = codec.GRIPPER_DISABLE
         self._send_critical(MotorEnable(codec.MOTOR_ALL, False), "disable (0x471 07 01)")
 
     def _count(self, key: str) -> None:
@@ -664,6 +671,7 @@ class Piper:
             time.sleep(max(0.0, min(next_send, deadline) - now))
         if cfg.gripper_present:
             self._enable_gripper(max(deadline - time.monotonic(), 0.2))
+        self._gripper_code = codec.GRIPPER_ENABLE
 
     def _enable_gripper(self, timeout_s: float) -> None:
         with self._lock:
