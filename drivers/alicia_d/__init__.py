@@ -1,6 +1,7 @@
 """Synria Alicia-D leader arm: serial codec (``codec``) and device driver (``device``)."""
 
 from drivers.alicia_d.device import (
+    JOINT_NAMES,
     REZERO_CONFIRMATION,
     AliciaD,
     AliciaDConfig,
@@ -14,6 +15,7 @@ from drivers.alicia_d.device import (
 )
 
 __all__ = [
+    "JOINT_NAMES",
     "REZERO_CONFIRMATION",
     "AliciaD",
     "AliciaDConfig",

@@ -225,6 +225,9 @@ def _percentile(values: list[float], q: float) -> float | None:
     return float(np.percentile(values, q)) if values else None
 
 
+JOINT_NAMES = ("joint_1", "joint_2", "joint_3", "joint_4", "joint_5", "joint_6")
+
+
 class AliciaD:
     """Alicia-D leader arm over USB serial.
 
@@ -233,6 +236,14 @@ class AliciaD:
         with AliciaD(AliciaDConfig(port="/dev/ttyACM0")) as leader:
             sample = leader.latest()
     """
+
+    # Feature name -> unit, in LeaderSample order (joints_rad[0..5], gripper, buttons).
+    observation_features: dict[str, str] = {
+        **{name: "rad" for name in JOINT_NAMES},
+        "gripper": "openness 0..1 (1 = trigger released, 0 = fully squeezed)",
+        "left_button": "bool, held (dead-man / enable)",
+        "right_button": "bool; presses via pop_right_presses() start/stop episodes",
+    }
 
     def __init__(self, config: AliciaDConfig) -> None:
         self.config = config
