@@ -87,6 +87,7 @@ def test_connect_reads_firmware_and_feedback_streams_at_reference_rates(rig):
         assert 32 <= rates[arbitration_id] <= 48, (hex(arbitration_id), rates[arbitration_id])
     state = piper.state()
     assert state.enabled_mask == 0 and state.ctrl_mode == 0
+    assert max(state.rx_age_s[i] for i in fast) < 0.1 and state.rx_age_s[codec.ID_FIRMWARE] > 0.3
     # Rest pose feedback, including the flange pose the sim computes from the SDK DH model.
     np.testing.assert_allclose(state.joints_rad, 0.0, atol=1e-9)
     x, y, z, rx, ry, rz = state.flange_pose
@@ -412,3 +413,30 @@ def test_streaming_cpu_cost(rig):
     )
     assert 2700 < frame_rate < 3400  # 8x200 + 6x200 + 6x40 = 3040
     assert sim_fraction < 0.25
+
+
+def test_firmware_joint_limits_can_be_queried(rig):
+    sim, piper = rig
+    limits = piper.read_joint_limits(timeout_s=1.0)
+    assert sorted(limits) == [1, 2, 3, 4, 5, 6]
+    for motor, (lo, hi, _speed) in limits.items():
+        expected_lo, expected_hi = JOINT_LIMITS_RAD[motor - 1]
+        assert lo == pytest.approx(expected_lo, abs=math.radians(0.1))
+        assert hi == pytest.approx(expected_hi, abs=math.radians(0.1))
+
+
+def test_mit_mode_sends_the_js_follower_mode_frame():
+    channel = unique_channel("mit")
+    seen: list[bytes] = []
+    with SimPiper(channel=channel) as sim, can.Bus(interface="virtual", channel=channel) as spy:
+        notifier = can.Notifier(spy, [lambda m: seen.append(bytes(m.data)) if m.arbitration_id == 0x151 else None])
+        try:
+            with Piper(make_config(channel, mit_mode=True, speed_percent=40)) as piper:
+                piper.enable()
+                piper.command(np.zeros(6), 0.0)
+                assert wait_until(lambda: len(seen) >= 1)
+                assert piper.wait_for_state(lambda s: s.ctrl_mode == 1 and s.mode_feed == 1, 1.0) is not None
+        finally:
+            notifier.stop()
+    assert seen[0] == bytes.fromhex("01 01 28 AD 00 00 00 00")
+    assert sim.status().speed_percent == 40

@@ -150,6 +150,7 @@ class FollowerState:
     joint_velocity_rad_s: np.ndarray | None = None  # from 0x251-0x256
     flange_pose: tuple[float, ...] | None = None  # x, y, z (m), rx, ry, rz (rad); R = Rz*Ry*Rx
     joints_t_monotonic: float = math.nan  # receipt time of the newest J5/J6 frame (completes a set)
+    rx_age_s: dict[int, float] = field(default_factory=dict)  # protocol ID -> time since last receipt
 
     @property
     def all_enabled(self) -> bool:
@@ -202,14 +203,16 @@ class CommandRecord:
 class _Rate:
     """Receive rate of one ID over a rolling window (reset per window; decays during silence)."""
 
-    __slots__ = ("window_start", "count", "rate")
+    __slots__ = ("window_start", "count", "rate", "last")
 
     def __init__(self, now: float) -> None:
         self.window_start = now
         self.count = 0
         self.rate = 0.0
+        self.last = now
 
     def tick(self, now: float, window: float) -> None:
+        self.last = now
         self.count += 1
         elapsed = now - self.window_start
         if elapsed >= window:
@@ -762,6 +765,7 @@ class Piper:
             enabled_mask=enabled_mask,
             feedback_age_s=age,
             rates_hz={base: r.value(now, window) for base, r in sorted(self._rates.items())},
+            rx_age_s={base: now - r.last for base, r in sorted(self._rates.items())},
             stale=bool(reasons),
             stale_reason="; ".join(reasons) or None,
             t_monotonic=now,
@@ -777,7 +781,8 @@ class Piper:
     def wait_for_state(self, predicate: Callable[[FollowerState], bool], timeout_s: float) -> FollowerState | None:
         """Block until a feedback update makes predicate(state) true; None on timeout.
 
-        Checked after every complete joint set, status, gripper and 0x26x frame, so a benchmark
+        Checked after every complete joint set, status, gripper and 0x26x frame (with the store
+        locked: the predicate must not call back into this Piper), so a benchmark
         can time command-to-feedback latency as `state.joints_t_monotonic - last_command().t_monotonic`.
         """
         deadline = time.monotonic() + timeout_s
