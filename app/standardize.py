@@ -276,6 +276,9 @@ def default_isr_selector(
             "cost": float(result.cost),
             "kept_ratio": float(result.kept_ratio),
         }
+        forced = getattr(result, "forced_indices", None)
+        if forced is not None:
+            info["forced_frames"] = int(len(forced))
         return Selection(np.asarray(result.indices, dtype=np.int64), info)
 
     return select
