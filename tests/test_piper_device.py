@@ -88,6 +88,8 @@ def test_connect_reads_firmware_and_feedback_streams_at_reference_rates(rig):
     state = piper.state()
     assert state.enabled_mask == 0 and state.ctrl_mode == 0
     assert max(state.rx_age_s[i] for i in fast) < 0.1 and state.rx_age_s[codec.ID_FIRMWARE] > 0.3
+    assert state.t_monotonic == state.joints_t_monotonic  # receipt time, like LeaderSample.t_monotonic
+    assert 0 <= state.snapshot_t_monotonic - state.t_monotonic < 0.1
     # Rest pose feedback, including the flange pose the sim computes from the SDK DH model.
     np.testing.assert_allclose(state.joints_rad, 0.0, atol=1e-9)
     x, y, z, rx, ry, rz = state.flange_pose

@@ -142,7 +142,9 @@ class FollowerState:
     rates_hz: dict[int, float]  # protocol ID (offset removed) -> receive rate
     stale: bool
     stale_reason: str | None
-    t_monotonic: float  # when this snapshot was taken
+    # time.monotonic() at receipt of the newest complete joint set (like LeaderSample.t_monotonic);
+    # the snapshot time while no joint feedback has arrived yet (stale is then True).
+    t_monotonic: float
     mode_feed: int = 0  # 0x2A1 byte 2: move mode echo
     motion_status: int = 0  # 0 reached target, 1 moving
     gripper_enabled: bool = False
@@ -151,6 +153,7 @@ class FollowerState:
     flange_pose: tuple[float, ...] | None = None  # x, y, z (m), rx, ry, rz (rad); R = Rz*Ry*Rx
     joints_t_monotonic: float = math.nan  # receipt time of the newest J5/J6 frame (completes a set)
     rx_age_s: dict[int, float] = field(default_factory=dict)  # protocol ID -> time since last receipt
+    snapshot_t_monotonic: float = math.nan  # when state() built this snapshot
 
     @property
     def all_enabled(self) -> bool:
@@ -768,7 +771,7 @@ class Piper:
             rx_age_s={base: now - r.last for base, r in sorted(self._rates.items())},
             stale=bool(reasons),
             stale_reason="; ".join(reasons) or None,
-            t_monotonic=now,
+            t_monotonic=self._joints_complete_t if math.isfinite(self._joints_complete_t) else now,
             mode_feed=status.mode_feed,
             motion_status=status.motion_status,
             gripper_enabled=bool(gripper and gripper.enabled),
@@ -776,6 +779,7 @@ class Piper:
             joint_velocity_rad_s=np.array(self._speed_mrad_s, dtype=np.float64) / 1000.0,
             flange_pose=pose,
             joints_t_monotonic=self._joints_complete_t,
+            snapshot_t_monotonic=now,
         )
 
     def wait_for_state(self, predicate: Callable[[FollowerState], bool], timeout_s: float) -> FollowerState | None:
