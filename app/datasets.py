@@ -365,6 +365,15 @@ def _validate_episode(root: Path, info: dict, row: dict, data_cache: dict, video
     return None
 
 
+def _missing_files(root: Path, info: dict, row: dict) -> str | None:
+    paths = [data_file_path(root, info, row)]
+    paths += [video_file_path(root, info, row, k) for k in video_keys(info["features"])]
+    for path in paths:
+        if not path.is_file():
+            return f"{path.relative_to(root)} is missing"
+    return None
+
+
 def _rewrite_parquet_keeping(path: Path, column: str, keep: set[int]) -> int:
     """Rewrite `path` atomically keeping rows whose `column` is in `keep`; returns rows kept."""
     table = pq.read_table(path)
@@ -451,7 +460,14 @@ def _rebuild_tasks(root: Path, info: dict, kept: list[dict]):
     )
 
 
-def repair_dataset(root: str | Path, *, keep_episodes: int | None = None) -> RepairReport:
+# Episodes whose files repair opens and measures; earlier ones only need to exist. A kill
+# only hurts the unfinished session and save() fsyncs before returning, so damage is at the end.
+DEEP_CHECKED_EPISODES = 5
+
+
+def repair_dataset(
+    root: str | Path, *, keep_episodes: int | None = None, check_all: bool = False
+) -> RepairReport:
     """Bring the dataset at `root` back to its last consistent state; safe to run any time
     no writer is open on it (at start-up, or after a failed save).
 
@@ -462,6 +478,9 @@ def repair_dataset(root: str | Path, *, keep_episodes: int | None = None) -> Rep
     every data/video/meta file no kept episode references; trims tasks, info.json totals and
     recomputes stats.json from the per-episode stats when anything changed. A directory that
     holds no finished episode and no info.json is removed, so ``create()`` can start afresh.
+
+    The last DEEP_CHECKED_EPISODES episodes (all with `check_all`) have their data rows
+    counted and video durations measured; earlier ones are checked for existence only.
     """
     root = Path(root)
     report = RepairReport(root=root)
@@ -505,7 +524,10 @@ def repair_dataset(root: str | Path, *, keep_episodes: int | None = None) -> Rep
                 f"episode indices in the metadata are not 0..N-1 at {expected}; dropped episodes from there"
             )
             break
-        problem = _validate_episode(root, info, row, data_cache, video_cache)
+        if check_all or expected >= len(rows) - DEEP_CHECKED_EPISODES:
+            problem = _validate_episode(root, info, row, data_cache, video_cache)
+        else:
+            problem = _missing_files(root, info, row)
         if problem:
             report.actions.append(f"dropped episode {expected}: {problem}")
             break
@@ -531,13 +553,11 @@ def repair_dataset(root: str | Path, *, keep_episodes: int | None = None) -> Rep
         referenced.add(data_file_path(root, info, row))
         for key in video_keys(info["features"]):
             referenced.add(video_file_path(root, info, row, key))
-    for row in kept:
-        path = data_file_path(root, info, row)
-        column = data_cache.get(path)
-        if isinstance(column, np.ndarray) and not np.isin(column, list(kept_ids)).all():
-            _rewrite_parquet_keeping(path, "episode_index", kept_ids)
-            data_cache[path] = None
-            report.actions.append(f"rewrote {path.relative_to(root)} without rows of unfinished episodes")
+    shared = {data_file_path(root, info, r) for r in rows if r["episode_index"] not in kept_ids}
+    shared &= {data_file_path(root, info, r) for r in kept}
+    for path in sorted(shared):
+        _rewrite_parquet_keeping(path, "episode_index", kept_ids)
+        report.actions.append(f"rewrote {path.relative_to(root)} without rows of dropped episodes")
 
     for top, pattern in ((DATA_DIR, "*.parquet"), (EPISODES_DIR, "*.parquet"), (VIDEOS_DIR, "*.mp4")):
         for path in sorted((root / top).rglob(pattern)):

@@ -290,3 +290,64 @@ def test_real_full_disk_on_a_small_tmpfs(tmp_path):
         ds[len(ds) - 1]  # the last finished episode decodes
     finally:
         subprocess.run(["umount", "-l", str(mount_point)], check=False)
+
+
+# ── repair of damage a kill cannot cause but a power cut or a disk can ──────────────────
+
+
+def test_repair_drops_a_finished_episode_whose_video_was_cut_short(tmp_path):
+    root = tmp_path / "raw"
+    writer = new_writer(root)
+    for _ in range(3):
+        record(writer, 20)
+    info, last = read_info(root), committed_episodes(root)[-1]
+    video = video_file_path(root, info, last, "observation.images.wrist")
+    video.write_bytes(video.read_bytes()[: video.stat().st_size // 3])
+
+    report = repair_dataset(root)
+    assert report.episodes == 2 and report.dropped_episodes == [2]
+    assert any("dropped episode 2" in a for a in report.actions)
+    assert read_info(root)["total_frames"] == 40
+    assert load(root).num_episodes == 2
+    assert record(writer, 20).episode_index == 2
+
+
+def test_repair_recomputes_unreadable_stats(tmp_path):
+    root = tmp_path / "raw"
+    writer = new_writer(root)
+    record(writer, 20)
+    record(writer, 10)
+    (root / "meta/stats.json").write_text("{")
+    report = repair_dataset(root)
+    assert "recomputed stats.json from the finished episodes" in report.actions
+    stats = __import__("json").loads((root / "meta/stats.json").read_text())
+    assert stats["observation.state"]["count"] == [30]
+    assert stats["observation.state"]["max"][1] == 19
+
+
+def test_rolling_back_an_episode_of_a_multi_episode_session(tmp_path):
+    """Datasets written by other tools put several episodes in one file; rollback rewrites it."""
+    from lerobot.configs import RGBEncoderConfig
+    from lerobot.datasets import LeRobotDataset
+
+    root = tmp_path / "other"
+    ds = LeRobotDataset.create(
+        "local/other", FPS, build_features(CAMS, H, W), root=root, robot_type=ROBOT_TYPE,
+        streaming_encoding=True, rgb_encoder=RGBEncoderConfig(vcodec="h264"),
+    )
+    try:
+        for episode in range(3):
+            for i in range(10 + episode):
+                ds.add_frame(make_frame(i, episode))
+            ds.save_episode()
+    finally:
+        ds.finalize()
+    assert len(list((root / "data").rglob("*.parquet"))) == 1
+
+    report = repair_dataset(root, keep_episodes=2)
+    assert report.dropped_episodes == [2]
+    assert any("rewrote data/" in a for a in report.actions)
+    loaded = load(root)
+    assert loaded.num_episodes == 2 and len(loaded) == 21
+    assert record(new_writer(root), 5).episode_index == 2
+    assert len(load(root)) == 26
