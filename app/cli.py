@@ -18,6 +18,18 @@ def _setup_logging(verbose: bool) -> None:
     # Third-party chatter (datasets, PyAV, numba) is not the operator's concern.
     for noisy in ("numba", "datasets", "urllib3", "huggingface_hub", "PIL", "fsspec", "libav"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
+    quiet_ffmpeg()
+
+
+def quiet_ffmpeg() -> None:
+    """libx264 prints per-stream statistics at INFO through FFmpeg's own logger on every close."""
+    try:
+        import av
+
+        av.logging.set_level(av.logging.ERROR)
+        av.logging.set_libav_level(av.logging.ERROR)
+    except ImportError:
+        pass
 
 
 def _config_from(args) -> "object":

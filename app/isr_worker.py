@@ -31,15 +31,19 @@ class CopyProgress:
     frames_total: int
 
 
-def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, fps_hint: int, vcodec: str,
+def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
                  encoder_threads: int, crf: int, gripper_max_m: float, requests, events) -> None:
     try:
         os.nice(10)
     except OSError:
         pass
-    from app.standardize import complete_pending, isr_selector_from_settings
+    from app.cli import quiet_ffmpeg
+    from app.standardize import complete_pending
 
-    selector = isr_selector_from_settings(isr, gripper_max_m=gripper_max_m)
+    quiet_ffmpeg()
+
+    selector = isr_selector(isr, gripper_max_m=gripper_max_m)
+    writer_kwargs = {"encoder_threads": encoder_threads, "crf": crf}
     while True:
         msg = requests.get()
         if msg == _STOP:
@@ -49,16 +53,16 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, fps_hint: int, vc
         stop_after = False
         try:
             while True:
-                stop_after = stop_after or requests.get_nowait() == _STOP
+                if requests.get_nowait() == _STOP:
+                    stop_after = True
         except queue.Empty:
             pass
         try:
-            def progress(episode_index: int, done: int, total: int) -> None:
-                events.put(("progress", episode_index, done, total))
+            def progress(done: int, total: int) -> None:
+                events.put(("progress", None, done, total))
 
             for result in complete_pending(Path(raw_dir), Path(isr_dir), selector, vcodec=vcodec,
-                                           encoder_threads=encoder_threads, crf=crf,
-                                           progress=progress):
+                                           progress=progress, writer_kwargs=writer_kwargs):
                 events.put(("done", result.episode_index, result.kept, result.total))
         except Exception as exc:  # noqa: BLE001 - reported to the session
             events.put(("error", None, f"{type(exc).__name__}: {exc}"))
@@ -67,17 +71,30 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, fps_hint: int, vc
             return
 
 
+def isr_selector(isr: ISRSettings, *, gripper_max_m: float):
+    """The configured ISR run on a raw episode: EE positions, the gripper signal, capture times."""
+    import isr as isr_lib
+    from app.standardize import default_isr_selector
+
+    params = isr_lib.ISRParams(d_target=isr.d_target, lambda_vel=isr.lambda_vel, lambda_acc=isr.lambda_acc,
+                               gripper_threshold=isr.gripper_threshold,
+                               gripper_merge_gap=isr.gripper_merge_gap)
+    keyframes = None if isr.keyframes == "none" else isr.keyframes
+    return default_isr_selector(params, keyframes=keyframes, gripper_max_m=gripper_max_m,
+                                use_capture_times=isr.use_capture_times)
+
+
 class StandardizedCopyWorker:
     """Front end in the recording process; the work happens in a spawned child process."""
 
-    def __init__(self, raw_dir: Path, isr_dir: Path, isr: ISRSettings, *, fps: int, vcodec: str,
+    def __init__(self, raw_dir: Path, isr_dir: Path, isr: ISRSettings, *, vcodec: str,
                  encoder_threads: int, crf: int, gripper_max_m: float):
         ctx = mp.get_context("spawn")
         self._requests = ctx.Queue()
         self._events = ctx.Queue()
         self._process = ctx.Process(
             target=_worker_main, name="isr-copy",
-            args=(str(raw_dir), str(isr_dir), isr, fps, vcodec, encoder_threads, crf, gripper_max_m,
+            args=(str(raw_dir), str(isr_dir), isr, vcodec, encoder_threads, crf, gripper_max_m,
                   self._requests, self._events),
             daemon=True)
         self._lock = threading.Lock()

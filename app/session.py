@@ -14,6 +14,7 @@ from __future__ import annotations
 import enum
 import logging
 import queue
+import sys
 import threading
 import time
 from collections import deque
@@ -140,6 +141,10 @@ class Session:
         self.connect()
 
     def open_writers(self) -> None:
+        # Importing lerobot (torch, datasets) takes seconds of GIL; do it before the tick runs,
+        # not in the writer thread at the first episode.
+        import lerobot.datasets.lerobot_dataset  # noqa: F401
+
         from app.datasets import repair_dataset
 
         cfg = self.config
@@ -154,7 +159,7 @@ class Session:
             crf=cfg.dataset.crf, on_outcome=self._outcomes.put)
         self.recorder.start()
         self.copier = StandardizedCopyWorker(
-            cfg.raw_dir, cfg.isr_dir, cfg.isr, fps=cfg.fps, vcodec=cfg.dataset.video_codec,
+            cfg.raw_dir, cfg.isr_dir, cfg.isr, vcodec=cfg.dataset.video_codec,
             encoder_threads=cfg.dataset.encoder_threads, crf=cfg.dataset.crf,
             gripper_max_m=cfg.gripper.stroke_max_m)
         self.copier.start()
@@ -175,6 +180,9 @@ class Session:
         self._say(f"connected: {self.rig.describe()}")
 
     def start_loop(self) -> None:
+        # The tick, the CAN listener and the serial poll are short; a shorter GIL switch interval
+        # (default 5 ms) lets them run on time while the writer thread encodes.
+        sys.setswitchinterval(0.001)
         self._stop.clear()
         self._thread = threading.Thread(target=self._loop, name="control-tick", daemon=True)
         self._thread.start()
