@@ -155,33 +155,34 @@ def read_info(root: Path) -> dict:
     return json.loads((Path(root) / INFO_PATH).read_text(encoding="utf-8"))
 
 
-def _readable_parquet(path: Path) -> bool:
-    try:
-        pq.read_metadata(path)
-        return True
-    except Exception:  # no footer, truncated, or not parquet at all
-        return False
+def _read_episode_rows(root: Path, with_stats: bool) -> tuple[list[dict], list[Path], list[Path], list[Path]]:
+    """Rows of the live meta/episodes files, by episode index.
 
-
-def _read_episode_rows(root: Path, with_stats: bool) -> tuple[list[dict], list[Path], list[Path]]:
-    """Rows of every readable meta/episodes file, plus the readable and unreadable files."""
-    rows: list[dict] = []
-    readable: list[Path] = []
+    Returns (rows, live files, unreadable files, superseded files). Unreadable: no footer, the
+    commit record of a session that did not finish. Superseded: every row is also in a
+    bigger file, which is what a crash in the middle of compaction leaves.
+    """
+    tables: dict[Path, pa.Table] = {}
     unreadable: list[Path] = []
-    for path in sorted((Path(root) / EPISODES_DIR).glob("*/*.parquet")):
+    for path in _episode_files_in_order(root):
         try:
-            table = pq.read_table(path)
+            names = pq.read_schema(path).names
+            columns = names if with_stats else [c for c in names if not c.startswith("stats/")]
+            tables[path] = pq.read_table(path, columns=columns)
         except Exception:
             unreadable.append(path)
-            continue
-        if not with_stats:
-            table = table.select([c for c in table.column_names if not c.startswith("stats/")])
-        for row in table.to_pylist():
+    indices = {p: set(t.column("episode_index").to_pylist()) for p, t in tables.items()}
+    superseded = []
+    if sum(map(len, indices.values())) != len(set().union(*indices.values())):
+        superseded = [p for p in tables if any(indices[p] < indices[q] for q in tables)]
+    rows: list[dict] = []
+    live = [p for p in tables if p not in superseded]
+    for path in live:
+        for row in tables[path].to_pylist():
             row["_meta_file"] = path
             rows.append(row)
-        readable.append(path)
     rows.sort(key=lambda r: r["episode_index"])
-    return rows, readable, unreadable
+    return rows, live, unreadable, superseded
 
 
 def committed_episodes(root: Path) -> list[dict]:
@@ -190,7 +191,7 @@ def committed_episodes(root: Path) -> list[dict]:
     Files without a footer belong to a session that did not finish and are ignored, so this
     is correct even before :func:`repair_dataset` has run.
     """
-    rows, _, _ = _read_episode_rows(Path(root), with_stats=False)
+    rows, _, _, _ = _read_episode_rows(Path(root), with_stats=False)
     out = []
     for expected, row in enumerate(rows):
         if row["episode_index"] != expected:
@@ -401,7 +402,14 @@ def _write_stats_from_episodes(root: Path, rows: list[dict]) -> None:
     from lerobot.datasets.compute_stats import aggregate_stats
     from lerobot.datasets.utils import serialize_dict
 
-    per_episode = [s for s in (_episode_stats_from_row(r) for r in rows) if s]
+    wanted = {r["episode_index"] for r in rows}
+    per_episode = []
+    for path in sorted({r["_meta_file"] for r in rows}, key=_chunk_file_key):
+        for row in pq.read_table(path).to_pylist():
+            if row["episode_index"] in wanted:
+                stats = _episode_stats_from_row(row)
+                if stats:
+                    per_episode.append(stats)
     if not per_episode:
         return
     atomic_write_json(root / STATS_PATH, serialize_dict(aggregate_stats(per_episode)))
@@ -494,9 +502,13 @@ def repair_dataset(
         _remove(root / IMAGES_DIR, root, report, "temporary frame images")
 
     info = _load_info_or_backup(root, report)
-    rows, readable_files, unreadable_files = _read_episode_rows(root, with_stats=True)
+    for path in sorted(p for top in ("meta", "data") for p in (root / top).rglob(".*.tmp")):
+        _remove(path, root, report, "temp file of an interrupted atomic write")
+    rows, readable_files, unreadable_files, superseded = _read_episode_rows(root, with_stats=False)
     for path in unreadable_files:
         _remove(path, root, report, "episode metadata without footer: the unfinished episode")
+    for path in superseded:
+        _remove(path, root, report, "rows already merged into a compacted metadata file")
 
     if info is None:
         if rows:
@@ -601,6 +613,46 @@ def repair_dataset(
     return report
 
 
+# Above this many meta/episodes files, open() merges them into one: every reader of the
+# metadata (repair, standardize, LeRobotDataset) pays a few ms per file for its wide footer.
+COMPACT_AFTER_FILES = 20
+
+
+def compact_episode_metadata(root: str | Path) -> int:
+    """Merge all meta/episodes files into the first one; returns how many files were merged.
+
+    Only for a repaired dataset with no writer open. Crash-safe: the merged file replaces the
+    first file atomically, then the others are deleted; a crash in between leaves files whose
+    rows are all in the merged one, which repair recognises as superseded and deletes.
+    """
+    root = Path(root)
+    files = _episode_files_in_order(root)
+    if len(files) < 2:
+        return 0
+    tables = [pq.read_table(p) for p in files]
+    merged = pa.concat_tables(tables, promote_options="default").sort_by("episode_index")
+    indices = merged.column("episode_index").to_pylist()
+    if indices != list(range(len(indices))) or read_info(root)["total_episodes"] != len(indices):
+        raise DatasetRepairError(f"{root}: metadata is not consistent; run repair_dataset() before compacting")
+    target = files[0]
+    chunk_index, file_index = _chunk_file_key(target)
+    for name, value in (("meta/episodes/chunk_index", chunk_index), ("meta/episodes/file_index", file_index)):
+        position = merged.schema.get_field_index(name)
+        column = pa.array([value] * merged.num_rows, type=merged.schema.field(name).type)
+        merged = merged.set_column(position, name, column)
+    tmp = target.with_name(f".compact-{os.getpid()}.tmp")
+    pq.write_table(merged, tmp, compression="snappy")
+    fsync_file(tmp)
+    os.replace(tmp, target)
+    fsync_dir(target.parent)
+    for path in files[1:]:
+        path.unlink()
+    for d in {p.parent for p in files}:
+        fsync_dir(d)
+    _remove_empty_dirs(root / EPISODES_DIR)
+    return len(files)
+
+
 # ── writer ──────────────────────────────────────────────────────────────────────────────
 
 
@@ -613,6 +665,83 @@ def _quiet_torchcodec_warning() -> None:
             return "torchcodec" not in record.getMessage()
 
     logging.getLogger("lerobot.utils.import_utils").addFilter(_Filter())
+
+
+class _Session:
+    """One lerobot writer session: the dataset metadata and lerobot's DatasetWriter on it."""
+
+    def __init__(self, meta, writer):
+        self.meta = meta
+        self.writer = writer
+
+    def add_frame(self, frame: dict) -> None:
+        self.writer.add_frame(frame)
+
+    def save_episode(self) -> None:
+        self.writer.save_episode()
+
+    def clear_episode_buffer(self) -> None:
+        self.writer.clear_episode_buffer()
+
+    def finalize(self) -> None:
+        self.writer.finalize()
+
+
+_APPEND_ONLY_METADATA = None
+
+
+def _append_only_metadata_class():
+    """LeRobotDatasetMetadata that loads only the newest meta/episodes file.
+
+    lerobot's writer needs nothing but the last episode's row (to continue file and frame
+    numbering). Loading every row, as LeRobotDataset.resume() does, goes through the HF
+    `datasets` cache: with hundreds of one-episode files that takes seconds per resume and
+    writes a fresh full copy of meta/episodes under ~/.cache on every new episode.
+    """
+    global _APPEND_ONLY_METADATA
+    if _APPEND_ONLY_METADATA is None:
+        import datasets
+        from lerobot.datasets.dataset_metadata import CODEBASE_VERSION, LeRobotDatasetMetadata
+        from lerobot.datasets.io_utils import load_info, load_stats, load_tasks
+        from lerobot.datasets.utils import check_version_compatibility
+
+        class AppendOnlyMetadata(LeRobotDatasetMetadata):
+            def _load_metadata(self):
+                self.info = load_info(self.root)
+                check_version_compatibility(self.repo_id, self._version, CODEBASE_VERSION)
+                self.tasks = load_tasks(self.root) if self.total_tasks > 0 else None
+                self.stats = load_stats(self.root)
+                self.episodes = None
+                if self.total_episodes > 0:
+                    table = _newest_episode_rows(self.root)
+                    last = table.column("episode_index").to_pylist()[-1]
+                    if last != self.total_episodes - 1:
+                        raise DatasetIntegrityError(
+                            f"{self.root}: info.json counts {self.total_episodes} episodes but the newest "
+                            f"metadata file ends at episode {last}; run repair_dataset() first"
+                        )
+                    self.episodes = datasets.Dataset(datasets.table.InMemoryTable(table))
+
+        _APPEND_ONLY_METADATA = AppendOnlyMetadata
+    return _APPEND_ONLY_METADATA
+
+
+def _episode_files_in_order(root: Path) -> list[Path]:
+    return sorted((Path(root) / EPISODES_DIR).glob("chunk-*/file-*.parquet"), key=_chunk_file_key)
+
+
+def _chunk_file_key(path: Path) -> tuple[int, int]:
+    return int(path.parent.name.split("-")[1]), int(path.stem.split("-")[1])
+
+
+def _newest_episode_rows(root: Path) -> pa.Table:
+    for path in reversed(_episode_files_in_order(root)):
+        try:
+            columns = [c for c in pq.read_schema(path).names if not c.startswith("stats/")]
+            return pq.read_table(path, columns=columns).sort_by("episode_index")
+        except Exception:
+            continue  # an unfinished session's file; repair removes it
+    raise DatasetIntegrityError(f"{root}: no readable meta/episodes file")
 
 
 @dataclass(frozen=True)
@@ -702,6 +831,8 @@ class EpisodeDatasetWriter:
                 self._repaired = True
             if (self.root / INFO_PATH).exists():
                 self._check_compatible(read_info(self.root))
+                if len(_episode_files_in_order(self.root)) > COMPACT_AFTER_FILES:
+                    compact_episode_metadata(self.root)
                 self._ds = self._resume()
             else:
                 self._ds = self._create()
@@ -720,36 +851,47 @@ class EpisodeDatasetWriter:
 
         return RGBEncoderConfig(vcodec=self.vcodec, crf=self.crf, preset=self.preset, g=self.gop)
 
-    def _create(self):
+    def _create(self) -> _Session:
         _quiet_torchcodec_warning()
-        from lerobot.datasets import LeRobotDataset
+        from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 
         self.root.parent.mkdir(parents=True, exist_ok=True)
-        return LeRobotDataset.create(
-            self.repo_id,
-            self.fps,
-            {k: {**v, "shape": tuple(v["shape"])} for k, v in self.features.items()},
-            root=self.root,
+        meta = LeRobotDatasetMetadata.create(
+            repo_id=self.repo_id,
+            fps=self.fps,
+            features={k: {**v, "shape": tuple(v["shape"])} for k, v in self.features.items()},
             robot_type=self.robot_type,
-            use_videos=True,
-            streaming_encoding=True,
-            rgb_encoder=self._encoder_config(),
-            encoder_threads=self.encoder_threads,
-            encoder_queue_maxsize=self.encoder_queue_maxsize,
-        )
-
-    def _resume(self):
-        _quiet_torchcodec_warning()
-        from lerobot.datasets import LeRobotDataset
-
-        return LeRobotDataset.resume(
-            self.repo_id,
             root=self.root,
-            streaming_encoding=True,
-            rgb_encoder=self._encoder_config(),
-            encoder_threads=self.encoder_threads,
-            encoder_queue_maxsize=self.encoder_queue_maxsize,
+            use_videos=True,
         )
+        return self._session(meta)
+
+    def _resume(self) -> _Session:
+        _quiet_torchcodec_warning()
+        return self._session(_append_only_metadata_class()(self.repo_id, self.root))
+
+    def _session(self, meta) -> _Session:
+        """lerobot's own writer (what LeRobotDataset.create/resume wrap) on `meta`."""
+        from lerobot.datasets.dataset_writer import DatasetWriter
+        from lerobot.datasets.video_utils import StreamingVideoEncoder
+
+        encoder = self._encoder_config()
+        writer = DatasetWriter(
+            meta=meta,
+            root=meta.root,
+            rgb_encoder=encoder,
+            depth_encoder=None,
+            encoder_threads=self.encoder_threads,
+            batch_encoding_size=1,
+            streaming_encoder=StreamingVideoEncoder(
+                fps=meta.fps,
+                rgb_encoder=encoder,
+                queue_maxsize=self.encoder_queue_maxsize,
+                encoder_threads=self.encoder_threads,
+            ),
+            initial_frames=meta.total_frames,
+        )
+        return _Session(meta, writer)
 
     def _check_compatible(self, info: dict) -> None:
         problems = describe_mismatch(info, fps=self.fps, features=self.features, robot_type=self.robot_type)
@@ -838,8 +980,9 @@ class EpisodeDatasetWriter:
                 ) from failure
             raise failure
         try:
-            video_frames = self._verify(index, length)
-            self._make_durable(index)
+            row = self._saved_row(ds, index)
+            video_frames = self._verify(row, index, length)
+            self._make_durable(row)
         except DatasetIntegrityError:
             self._roll_back(index)
             raise
@@ -848,8 +991,9 @@ class EpisodeDatasetWriter:
             if is_disk_full(exc):
                 raise DiskFullError(f"disk full while saving episode {index} to {self.root}: {exc}") from exc
             raise
-        tasks = tuple(episode_row(self.root, index)["tasks"])
-        return SavedEpisode(self.root, index, length, tasks, video_frames, time.perf_counter() - start)
+        return SavedEpisode(
+            self.root, index, length, tuple(row["tasks"]), video_frames, time.perf_counter() - start
+        )
 
     def _roll_back(self, episode_index: int) -> None:
         try:
@@ -857,16 +1001,41 @@ class EpisodeDatasetWriter:
         except Exception:
             logger.exception("rolling back episode %s of %s failed; start-up repair will retry", episode_index, self.root)
 
-    def _verify(self, episode_index: int, length: int) -> dict[str, int]:
-        info = read_info(self.root)
-        rows = committed_episodes(self.root)
-        if len(rows) != episode_index + 1 or info["total_episodes"] != episode_index + 1:
-            raise DatasetIntegrityError(
-                f"episode {episode_index} of {self.root} is not committed: metadata lists {len(rows)} episode(s), "
-                f"info.json {info['total_episodes']}"
+    def _saved_row(self, ds, episode_index: int) -> dict:
+        """The episode's metadata row, read back from the file this session wrote.
+
+        Only that file is read, so save() does not slow down as the dataset grows.
+        """
+        latest = getattr(ds.meta, "latest_episode", None) or {}
+
+        def first(value):
+            return value[0] if isinstance(value, list) else value
+
+        try:
+            path = self.root / EPISODES_DIR / "chunk-{:03d}/file-{:03d}.parquet".format(
+                first(latest["meta/episodes/chunk_index"]), first(latest["meta/episodes/file_index"])
             )
-        row = rows[episode_index]
+        except KeyError:
+            raise DatasetIntegrityError(f"episode {episode_index} of {self.root} was not committed") from None
+        try:
+            columns = [c for c in pq.read_schema(path).names if not c.startswith("stats/")]
+            rows = pq.read_table(path, columns=columns).to_pylist()
+        except Exception as exc:
+            raise DatasetIntegrityError(
+                f"episode {episode_index} of {self.root}: its metadata file {path.relative_to(self.root)} "
+                f"is unreadable ({exc})"
+            ) from exc
+        for row in rows:
+            if row["episode_index"] == episode_index:
+                row["_meta_file"] = path
+                return row
+        raise DatasetIntegrityError(f"episode {episode_index} is missing from {path.relative_to(self.root)}")
+
+    def _verify(self, row: dict, episode_index: int, length: int) -> dict[str, int]:
+        info = read_info(self.root)
         problems = []
+        if info["total_episodes"] != episode_index + 1:
+            problems.append(f"info.json counts {info['total_episodes']} episodes, expected {episode_index + 1}")
         if row["length"] != length:
             problems.append(f"metadata length {row['length']} != {length} frames recorded")
         data_rows = _episode_rows_in_data_file(data_file_path(self.root, info, row), episode_index)
@@ -886,10 +1055,9 @@ class EpisodeDatasetWriter:
             )
         return video_frames
 
-    def _make_durable(self, episode_index: int) -> None:
+    def _make_durable(self, row: dict) -> None:
         """fsync the episode's files so a power cut after save() cannot lose it."""
         info = read_info(self.root)
-        row = episode_row(self.root, episode_index)
         paths = [row["_meta_file"], data_file_path(self.root, info, row)]
         paths += [video_file_path(self.root, info, row, k) for k in video_keys(info["features"])]
         paths += [self.root / p for p in (INFO_PATH, STATS_PATH, TASKS_PATH)]
@@ -966,6 +1134,7 @@ __all__ = [
     "SavedEpisode",
     "atomic_write_json",
     "committed_episodes",
+    "compact_episode_metadata",
     "count_video_frames",
     "describe_mismatch",
     "episode_count",

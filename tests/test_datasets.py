@@ -351,3 +351,30 @@ def test_rolling_back_an_episode_of_a_multi_episode_session(tmp_path):
     assert loaded.num_episodes == 2 and len(loaded) == 21
     assert record(new_writer(root), 5).episode_index == 2
     assert len(load(root)) == 26
+
+
+def test_metadata_files_are_compacted_and_a_crash_mid_compaction_is_repaired(tmp_path, monkeypatch):
+    import app.datasets as datasets_module
+
+    monkeypatch.setattr(datasets_module, "COMPACT_AFTER_FILES", 3)
+    root = tmp_path / "raw"
+    writer = new_writer(root)
+    for _ in range(5):
+        record(writer, 6)
+    episode_files = sorted((root / "meta/episodes").rglob("*.parquet"))
+    assert len(episode_files) <= 4, "open() merges the files once there are more than 3"
+    assert load(root).num_episodes == 5
+
+    # A crash between replacing the first file and deleting the others leaves duplicates.
+    before = {p: p.read_bytes() for p in sorted((root / "meta/episodes").rglob("*.parquet"))}
+    assert datasets_module.compact_episode_metadata(root) == len(before)
+    for path, content in before.items():
+        if not path.exists():
+            path.write_bytes(content)
+    assert len(committed_episodes(root)) == 5
+    report = repair_dataset(root)
+    assert any("merged into a compacted" in a for a in report.actions)
+    assert len(list((root / "meta/episodes").rglob("*.parquet"))) == 1
+    assert load(root).num_episodes == 5
+    assert record(writer, 6).episode_index == 5
+    assert list(load(root).meta.episodes["length"]) == [6] * 6
