@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -15,8 +16,12 @@ LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
 def _setup_logging(verbose: bool) -> None:
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, format=LOG_FORMAT)
+    # Datasets live on local disk: never reach for the Hub, and no per-save progress bars.
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    os.environ.setdefault("HF_DATASETS_DISABLE_PROGRESS_BARS", "1")
     # Third-party chatter (datasets, PyAV, numba) is not the operator's concern.
-    for noisy in ("numba", "datasets", "urllib3", "huggingface_hub", "PIL", "fsspec", "libav"):
+    for noisy in ("numba", "datasets", "urllib3", "huggingface_hub", "PIL", "fsspec", "libav",
+                  "lerobot.configs.video"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
     quiet_ffmpeg()
 
@@ -132,6 +137,19 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"config error: {exc}", file=sys.stderr)
         return 2
+    except Exception as exc:  # noqa: BLE001 - known operator-facing errors get one clear line
+        from app.datasets import DatasetError
+        from drivers.alicia_d import AliciaDError
+        from drivers.cameras import CameraError
+        from drivers.piper import PiperError
+
+        if isinstance(exc, DatasetError):
+            print(f"dataset error: {exc}", file=sys.stderr)
+            return 1
+        if isinstance(exc, (AliciaDError, PiperError, CameraError)):
+            print(f"rig error: {exc}", file=sys.stderr)
+            return 1
+        raise
     except KeyboardInterrupt:
         return 130
 

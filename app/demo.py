@@ -45,7 +45,7 @@ def episode_table(raw_dir: Path, isr_dir: Path) -> list[dict]:
         positions = np.stack(group["observation.ee_pos"].to_numpy()).astype(np.float64)
         times = np.stack(group["capture_time_ns"].to_numpy())[:, 0].astype(np.float64) / 1e9
         kept = isr[isr["episode_index"] == episode_index] if len(isr) else isr
-        indices = (np.sort(np.concatenate(kept["source_frame_index"].to_numpy()).astype(np.int64))
+        indices = (np.sort(np.stack(kept["source_frame_index"].to_numpy()).reshape(-1).astype(np.int64))
                    if len(kept) else np.zeros(0, dtype=np.int64))
         before = summarize(positions, times - times[0], np.arange(len(positions)))
         after = summarize(positions, times - times[0], indices) if len(indices) >= 2 else None

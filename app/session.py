@@ -132,6 +132,7 @@ class Session:
         self._on_saved_callbacks: list = []
         self._pending_records: deque[EpisodeRecord] = deque()  # ended, outcome not yet known
         self._estop_requested = threading.Event()
+        self._abort_unacknowledged = False  # the leader button's next press acknowledges an abort
         self._kinematics = None
 
     # ------------------------------------------------------------------ lifecycle
@@ -145,7 +146,7 @@ class Session:
         # not in the writer thread at the first episode.
         import lerobot.datasets.lerobot_dataset  # noqa: F401
 
-        from app.datasets import repair_dataset
+        from app.datasets import DatasetMismatchError, describe_mismatch, read_info, repair_dataset
 
         cfg = self.config
         for directory in (cfg.raw_dir, cfg.isr_dir):
@@ -153,6 +154,15 @@ class Session:
                 report = repair_dataset(directory)
                 if report.changed:
                     self._say(f"repaired {report}")
+        if (cfg.raw_dir / "meta" / "info.json").exists():
+            # Resuming: refuse at start-up, not at the first episode, when this rig would write
+            # something the existing dataset does not hold.
+            problems = describe_mismatch(read_info(cfg.raw_dir), fps=cfg.fps, features=self.features,
+                                         robot_type=ROBOT_TYPE)
+            if problems:
+                raise DatasetMismatchError(
+                    f"cannot resume {cfg.raw_dir}: " + "; ".join(problems)
+                    + " — record into a new dataset (--name) or use the config it was recorded with")
         self.recorder = RecorderThread(
             cfg.raw_dir, fps=cfg.fps, features=self.features, robot_type=ROBOT_TYPE,
             vcodec=cfg.dataset.video_codec, encoder_threads=cfg.dataset.encoder_threads,
@@ -369,6 +379,12 @@ class Session:
             except queue.Empty:
                 return
             if name == "toggle":
+                if self.state != State.RECORDING and self._abort_unacknowledged:
+                    # The operator was mid-demonstration when the episode was aborted; their next
+                    # press is the "stop" they had planned, not a new start.
+                    self._abort_unacknowledged = False
+                    self._say("abort acknowledged; press the button again to record a new episode")
+                    continue
                 name = "save" if self.state == State.RECORDING else "start"
             if name == "reset":
                 self._reset(follower)
@@ -419,6 +435,7 @@ class Session:
         self._say("engaging: ramping the follower to the leader's pose")
 
     def _begin_episode(self, now: float) -> None:
+        self._abort_unacknowledged = False
         self._timing = EpisodeTiming(self.config.period_s)
         self._episode = EpisodeRecord(number=len(self.episodes) + 1, started_at=now)
         self.episodes.append(self._episode)
@@ -443,6 +460,7 @@ class Session:
 
     def _abort_episode(self, message: str) -> None:
         log.warning(message)
+        self._abort_unacknowledged = True
         if self._episode is not None:
             record = self._episode
             self._end_episode(save=False, reason=message)

@@ -311,6 +311,13 @@ def test_stale_camera_aborts_the_episode(session, rig):
     assert session.episodes[-1].state == "aborted"
     assert "camera 'wrist' is stale" in session.messages[-1]
     assert session.recorder.ended[-1][0] is False
+    # The operator's next button press is the "stop" they planned: it acknowledges the abort.
+    rig.leader.presses = 1
+    clock.tick(session, 1, leader_pose=POSE)
+    assert session.state == State.TELEOP and "abort acknowledged" in session.messages[-1]
+    rig.leader.presses = 1
+    clock.tick(session, 1, leader_pose=POSE)
+    assert session.state == State.RECORDING
 
 
 def test_stale_follower_aborts_the_episode(session, rig):
