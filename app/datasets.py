@@ -613,27 +613,42 @@ def repair_dataset(
     return report
 
 
-# Above this many meta/episodes files, open() merges them into one: every reader of the
-# metadata (repair, standardize, LeRobotDataset) pays a few ms per file for its wide footer.
+# Once more than this many small meta/episodes files (fewer rows than this each) follow the
+# last big one, open() merges them: every reader of the metadata (repair, standardize,
+# LeRobotDataset) pays a few ms per file for its wide footer. Merging only the small tail
+# keeps the cost of a merge constant however large the dataset grows.
 COMPACT_AFTER_FILES = 20
 
 
-def compact_episode_metadata(root: str | Path) -> int:
-    """Merge all meta/episodes files into the first one; returns how many files were merged.
+def _small_trailing_episode_files(root: Path) -> list[Path]:
+    tail: list[Path] = []
+    for path in reversed(_episode_files_in_order(root)):
+        try:
+            rows = pq.read_metadata(path).num_rows
+        except Exception:
+            break
+        if rows >= COMPACT_AFTER_FILES:
+            break
+        tail.append(path)
+    return tail[::-1]
+
+
+def compact_episode_metadata(root: str | Path, files: list[Path] | None = None) -> int:
+    """Merge consecutive meta/episodes `files` (default: all) into the first; returns how many.
 
     Only for a repaired dataset with no writer open. Crash-safe: the merged file replaces the
     first file atomically, then the others are deleted; a crash in between leaves files whose
     rows are all in the merged one, which repair recognises as superseded and deletes.
     """
     root = Path(root)
-    files = _episode_files_in_order(root)
+    files = list(files) if files is not None else _episode_files_in_order(root)
     if len(files) < 2:
         return 0
-    tables = [pq.read_table(p) for p in files]
-    merged = pa.concat_tables(tables, promote_options="default").sort_by("episode_index")
+    merged = pa.concat_tables([pq.read_table(p) for p in files], promote_options="default")
+    merged = merged.sort_by("episode_index")
     indices = merged.column("episode_index").to_pylist()
-    if indices != list(range(len(indices))) or read_info(root)["total_episodes"] != len(indices):
-        raise DatasetRepairError(f"{root}: metadata is not consistent; run repair_dataset() before compacting")
+    if indices != list(range(indices[0], indices[0] + len(indices))):
+        raise DatasetRepairError(f"{root}: episodes in {files[0].name}.. are not consecutive; run repair_dataset()")
     target = files[0]
     chunk_index, file_index = _chunk_file_key(target)
     for name, value in (("meta/episodes/chunk_index", chunk_index), ("meta/episodes/file_index", file_index)):
@@ -831,8 +846,9 @@ class EpisodeDatasetWriter:
                 self._repaired = True
             if (self.root / INFO_PATH).exists():
                 self._check_compatible(read_info(self.root))
-                if len(_episode_files_in_order(self.root)) > COMPACT_AFTER_FILES:
-                    compact_episode_metadata(self.root)
+                small_tail = _small_trailing_episode_files(self.root)
+                if len(small_tail) > COMPACT_AFTER_FILES:
+                    compact_episode_metadata(self.root, small_tail)
                 self._ds = self._resume()
             else:
                 self._ds = self._create()

@@ -289,6 +289,8 @@ def default_isr_selector(
 
 @dataclass(frozen=True)
 class StandardizedEpisode:
+    """One standardized copy: kept/total frames, the kept source indices and the selector's figures."""
+
     episode_index: int
     kept: int
     total: int
@@ -303,6 +305,9 @@ def _frame_value(array: np.ndarray, i: int, feature: dict) -> np.ndarray:
 
 
 def _isr_writer(raw_info: dict, isr_dir: Path, vcodec: str, **writer_kwargs) -> EpisodeDatasetWriter:
+    # Decoding outruns encoding, so the encoder queue would fill to its maximum: keep it at one
+    # second of frames (the writer waits for room, so nothing is dropped) to bound memory.
+    writer_kwargs.setdefault("encoder_queue_maxsize", raw_info["fps"])
     return EpisodeDatasetWriter(
         isr_dir,
         fps=raw_info["fps"],
@@ -365,20 +370,20 @@ def _copy_frames(episode: EpisodeData, indices: np.ndarray, writer: EpisodeDatas
     keep = np.zeros(episode.length, dtype=bool)
     keep[indices] = True
     last_kept = int(indices[-1])
-    for i in range(episode.length):
-        images = [next(s) for s in streams]
-        if keep[i]:
-            frame = {k: _frame_value(episode.columns[k], i, features[k]) for k in scalar_keys}
-            frame.update(zip(video_keys, images, strict=True))
-            frame[SOURCE_FRAME_INDEX_KEY] = np.array([i], dtype=np.int64)
-            frame["task"] = episode.task
-            writer.add_frame(frame)
-        if progress is not None:
-            progress(i + 1, episode.length)
-        if i == last_kept:
-            break
-    for s in streams:
-        s.close()
+    try:
+        for i in range(last_kept + 1):  # frames after the last kept one need no decoding
+            images = [next(s) for s in streams]
+            if keep[i]:
+                frame = {k: _frame_value(episode.columns[k], i, features[k]) for k in scalar_keys}
+                frame.update(zip(video_keys, images, strict=True))
+                frame[SOURCE_FRAME_INDEX_KEY] = np.array([i], dtype=np.int64)
+                frame["task"] = episode.task
+                writer.add_frame(frame)
+            if progress is not None:
+                progress(i + 1, episode.length)
+    finally:
+        for s in streams:
+            s.close()  # closes the video files now rather than at garbage collection
     return writer.save()
 
 
