@@ -682,6 +682,11 @@ def _quiet_torchcodec_warning() -> None:
     logging.getLogger("lerobot.utils.import_utils").addFilter(_Filter())
 
 
+# Datasets repaired by this process: after that, every save either verifies or rolls back,
+# so later writers on the same directory (one per episode is fine) skip the start-up scan.
+_REPAIRED_THIS_PROCESS: set[Path] = set()
+
+
 class _Session:
     """One lerobot writer session: the dataset metadata and lerobot's DatasetWriter on it."""
 
@@ -816,7 +821,6 @@ class EpisodeDatasetWriter:
         self._ds = None
         self._episode_index: int | None = None
         self._frames = 0
-        self._repaired = False
         self.last_repair: RepairReport | None = None
 
     # state
@@ -841,9 +845,10 @@ class EpisodeDatasetWriter:
         if self._ds is not None:
             raise RuntimeError("a session is already open: save() or discard() it first")
         try:
-            if not self._repaired:
+            key = self.root.resolve()
+            if key not in _REPAIRED_THIS_PROCESS:
                 self.last_repair = repair_dataset(self.root)
-                self._repaired = True
+                _REPAIRED_THIS_PROCESS.add(key)
             if (self.root / INFO_PATH).exists():
                 self._check_compatible(read_info(self.root))
                 small_tail = _small_trailing_episode_files(self.root)

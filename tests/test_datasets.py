@@ -106,7 +106,7 @@ def recorded(tmp_path_factory):
     saved.append(record(writer, 30, task="stack the cubes"))
     fresh = new_writer(root)
     saved.append(record(fresh, 40))
-    assert not fresh.last_repair.changed
+    assert repair_dataset(root).actions == []
     return root, saved
 
 
