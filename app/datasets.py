@@ -682,6 +682,11 @@ def _quiet_torchcodec_warning() -> None:
     logging.getLogger("lerobot.utils.import_utils").addFilter(_Filter())
 
 
+# Encoder presets used when the caller gives none. x264 "veryfast" costs 4.2 ms/frame at
+# 640x480 on the 2-core target vs 6.0 ms for its default "medium" (files ~30 % larger);
+# encoding competes with the control loop. Other codecs keep lerobot's defaults.
+DEFAULT_PRESETS = {"h264": "veryfast", "hevc": "veryfast"}
+
 # Datasets repaired by this process: after that, every save either verifies or rolls back,
 # so later writers on the same directory (one per episode is fine) skip the start-up scan.
 _REPAIRED_THIS_PROCESS: set[Path] = set()
@@ -786,7 +791,14 @@ class EpisodeDatasetWriter:
     Video: streaming encoding (frames are encoded while recording, so ``save()`` does not
     encode). lerobot 0.6.1 silently drops a frame when a camera's encoder queue stays full for
     0.1 s, which leaves the MP4 shorter than the parquet; ``add_frame`` therefore waits for
-    queue room instead (the control loop sees an overrun rather than a corrupt episode).
+    queue room instead (whoever calls add_frame is slowed down rather than the episode corrupted).
+
+    Parameters: `fps`, `features` (see app.features), `robot_type` — checked against an
+    existing dataset; `repo_id` only names the dataset (nothing is uploaded); `vcodec` (any
+    lerobot RGBEncoderConfig codec), `crf`, `preset` (None: DEFAULT_PRESETS), `gop` (keyframe
+    interval, lerobot's 2 keeps random access fast for training), `encoder_threads` per
+    camera, `encoder_queue_maxsize` frames buffered per camera (default 10 s worth).
+    One thread uses a writer; one writer per dataset directory at a time.
     """
 
     def __init__(
@@ -870,7 +882,8 @@ class EpisodeDatasetWriter:
     def _encoder_config(self):
         from lerobot.configs import RGBEncoderConfig
 
-        return RGBEncoderConfig(vcodec=self.vcodec, crf=self.crf, preset=self.preset, g=self.gop)
+        preset = self.preset if self.preset is not None else DEFAULT_PRESETS.get(self.vcodec)
+        return RGBEncoderConfig(vcodec=self.vcodec, crf=self.crf, preset=preset, g=self.gop)
 
     def _create(self) -> _Session:
         _quiet_torchcodec_warning()
