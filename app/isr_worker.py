@@ -37,6 +37,9 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
         os.nice(10)
     except OSError:
         pass
+    # Import everything (torch, lerobot) now, at start-up, not during a recording.
+    import lerobot.datasets.lerobot_dataset  # noqa: F401
+
     from app.cli import quiet_ffmpeg
     from app.standardize import complete_pending
 
