@@ -343,6 +343,11 @@ def test_rolling_back_an_episode_of_a_multi_episode_session(tmp_path):
     finally:
         ds.finalize()
     assert len(list((root / "data").rglob("*.parquet"))) == 1
+    from app.standardize import read_episode
+
+    middle = read_episode(root, 1)  # its frames sit in the middle of a shared video file
+    assert [round(f.mean() / 8) for f in middle.frames("observation.images.front")] == list(range(11))
+    np.testing.assert_array_equal(middle.columns["frame_index"], np.arange(11))
 
     report = repair_dataset(root, keep_episodes=2)
     assert report.dropped_episodes == [2]
