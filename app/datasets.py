@@ -558,13 +558,13 @@ def repair_dataset(
                 _rewrite_parquet_keeping(path, "episode_index", kept_ids)
                 report.actions.append(f"rewrote {path.relative_to(root)} without dropped episodes")
 
-    # Shared data files (several episodes per file) must not keep rows of dropped episodes,
-    # because the loader reads every parquet under data/.
     referenced: set[Path] = {r["_meta_file"] for r in kept}
     for row in kept:
         referenced.add(data_file_path(root, info, row))
         for key in video_keys(info["features"]):
             referenced.add(video_file_path(root, info, row, key))
+    # Data files shared with dropped episodes (several episodes per file, as other tools write)
+    # must lose those rows, because the loader reads every parquet under data/.
     shared = {data_file_path(root, info, r) for r in rows if r["episode_index"] not in kept_ids}
     shared &= {data_file_path(root, info, r) for r in kept}
     for path in sorted(shared):
