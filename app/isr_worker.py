@@ -60,13 +60,20 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
                     stop_after = True
         except queue.Empty:
             pass
+        current = [None]
         try:
-            def progress(done: int, total: int) -> None:
-                events.put(("progress", None, done, total))
+            def started(episode_index: int) -> None:
+                current[0] = episode_index
+                events.put(("progress", episode_index, 0, 0))
 
-            for result in complete_pending(Path(raw_dir), Path(isr_dir), selector, vcodec=vcodec,
-                                           progress=progress, writer_kwargs=writer_kwargs):
+            def progress(done: int, total: int) -> None:
+                events.put(("progress", current[0], done, total))
+
+            def finished(result) -> None:
                 events.put(("done", result.episode_index, result.kept, result.total))
+
+            complete_pending(Path(raw_dir), Path(isr_dir), selector, vcodec=vcodec, progress=progress,
+                             writer_kwargs=writer_kwargs, on_start=started, on_episode=finished)
         except Exception as exc:  # noqa: BLE001 - reported to the session
             events.put(("error", None, f"{type(exc).__name__}: {exc}"))
         events.put(("idle",))

@@ -476,18 +476,29 @@ def complete_pending(
     vcodec: str = "h264",
     progress: Callable[[int, int], None] | None = None,
     writer_kwargs: dict | None = None,
+    on_start: Callable[[int], None] | None = None,
+    on_episode: Callable[[StandardizedEpisode], None] | None = None,
 ) -> list[StandardizedEpisode]:
-    """Repair the copy, fix meta/isr.json, then standardize every pending raw episode in order."""
+    """Repair the copy, fix meta/isr.json, then standardize every pending raw episode in order.
+
+    `on_start(episode_index)` and `on_episode(result)` report each copy as it begins and ends, for
+    progress displays; the list of results is returned at the end.
+    """
     raw_dir, isr_dir = Path(raw_dir), Path(isr_dir)
     if isr_dir.exists():
         repair_dataset(isr_dir)
     _fix_isr_meta(raw_dir, isr_dir, selector)
-    return [
-        standardize_episode(
+    results = []
+    for k in pending_episodes(raw_dir, isr_dir):
+        if on_start is not None:
+            on_start(k)
+        result = standardize_episode(
             raw_dir, isr_dir, k, selector, vcodec=vcodec, progress=progress, writer_kwargs=writer_kwargs
         )
-        for k in pending_episodes(raw_dir, isr_dir)
-    ]
+        results.append(result)
+        if on_episode is not None:
+            on_episode(result)
+    return results
 
 
 __all__ = [
