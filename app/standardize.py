@@ -327,13 +327,17 @@ def standardize_episode(
     vcodec: str = "h264",
     progress: Callable[[int, int], None] | None = None,
     writer_kwargs: dict | None = None,
+    copy_as: int | None = None,
 ) -> StandardizedEpisode:
     """Write the frames `selector` keeps of raw episode `episode_index` to the copy at `isr_dir`.
 
     The copy's episode gets the same index (it must be the copy's next one) and task; every
     feature of a kept frame comes from the same raw row, images from the same source frame.
-    `progress(frames_done, total)` is called as raw frames are decoded.
+    `copy_as` gives the copy another index instead (e.g. 0 in a one-episode staging dataset
+    that is appended to the real copy later). `progress(frames_done, total)` is called as raw
+    frames are decoded.
     """
+    copy_index = episode_index if copy_as is None else copy_as
     raw_dir, isr_dir = Path(raw_dir), Path(isr_dir)
     start = time.perf_counter()
     episode = read_episode(raw_dir, episode_index)
@@ -346,7 +350,7 @@ def standardize_episode(
     next_index = writer.open()
     saved = None
     try:
-        if next_index != episode_index:
+        if next_index != copy_index:
             raise StandardizeOrderError(
                 f"{isr_dir} has {next_index} episode(s); raw episode {episode_index} can only be copied as "
                 f"episode {next_index}. Copy episodes in order (complete_pending does)."
@@ -356,7 +360,7 @@ def standardize_episode(
         if writer.is_open:
             writer.discard()
 
-    _record_isr_meta(isr_dir, raw_dir, episode_index, len(indices), episode.length, info)
+    _record_isr_meta(isr_dir, raw_dir, copy_index, len(indices), episode.length, info)
     return StandardizedEpisode(
         episode_index, len(indices), episode.length, indices, info, saved, time.perf_counter() - start
     )
@@ -388,6 +392,12 @@ def _copy_frames(episode: EpisodeData, indices: np.ndarray, writer: EpisodeDatas
 
 
 # ── meta/isr.json ───────────────────────────────────────────────────────────────────────
+
+
+def record_isr_meta(isr_dir: str | Path, raw_dir: str | Path, episode_index: int, kept: int, total: int,
+                    info: dict) -> None:
+    """Record one copied episode's figures in the copy's meta/isr.json (atomically)."""
+    _record_isr_meta(Path(isr_dir), Path(raw_dir), episode_index, kept, total, _jsonable(dict(info)))
 
 
 def read_isr_meta(isr_dir: str | Path) -> dict:
@@ -468,6 +478,15 @@ def _fix_isr_meta(raw_dir: Path, isr_dir: Path, selector: Selector) -> list[int]
     return recomputed
 
 
+def prepare_copy(raw_dir: str | Path, isr_dir: str | Path, selector: Selector) -> None:
+    """Repair the copy (what a crash left) and make meta/isr.json match its finished episodes:
+    the first half of :func:`complete_pending`, for callers that write the episodes themselves."""
+    raw_dir, isr_dir = Path(raw_dir), Path(isr_dir)
+    if isr_dir.exists():
+        repair_dataset(isr_dir)
+    _fix_isr_meta(raw_dir, isr_dir, selector)
+
+
 def complete_pending(
     raw_dir: str | Path,
     isr_dir: str | Path,
@@ -512,7 +531,9 @@ __all__ = [
     "default_isr_selector",
     "every_nth_selector",
     "pending_episodes",
+    "prepare_copy",
     "read_episode",
     "read_isr_meta",
+    "record_isr_meta",
     "standardize_episode",
 ]
