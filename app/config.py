@@ -410,7 +410,7 @@ def _operator(s: _Section) -> OperatorSettings:
     out = OperatorSettings(
         seed=s.integer("seed", 0),
         styles=tuple(styles),
-        idle_s=s.number("idle_s", 4.0, lo=0.5, hi=600.0),
+        idle_s=s.number("idle_s", 4.0, lo=0.5, hi=1e6),
         time_scale=s.number("time_scale", 1.0, lo=0.05, hi=20.0),
     )
     s.check_unknown()

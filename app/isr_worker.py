@@ -12,6 +12,7 @@ import logging
 import multiprocessing as mp
 import os
 import queue
+import signal
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +38,10 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
         os.nice(10)
     except OSError:
         pass
+    # Ctrl-C and systemd's stop signal reach the whole process group. The recording process
+    # decides when this worker stops (after the pending copies), so the worker ignores them.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     # Import everything (torch, lerobot) now, at start-up, not during a recording.
     import lerobot.datasets.lerobot_dataset  # noqa: F401
 
@@ -47,8 +52,16 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
 
     selector = isr_selector(isr, gripper_max_m=gripper_max_m)
     writer_kwargs = {"encoder_threads": encoder_threads, "crf": crf}
+    parent = os.getppid()
     while True:
-        msg = requests.get()
+        try:
+            msg = requests.get(timeout=1.0)
+        except queue.Empty:
+            if os.getppid() != parent:
+                return  # the recording process is gone; its next start completes what is pending
+            continue
+        except (EOFError, OSError):
+            return
         if msg == _STOP:
             return
         # Coalesce bursts of sync requests: one pass completes everything pending. A stop
