@@ -70,11 +70,10 @@ class Rig:
         follower_sim = SimPiper(channel=cfg.follower.channel, interface="virtual")
         follower_sim.start()
         mapping = self.mapping
-        clock_start = time.monotonic()
         scale = cfg.operator.time_scale
 
         def leader_pose() -> LeaderPose:
-            sample = operator.sample((time.monotonic() - clock_start) * scale)
+            sample = operator.sample(self.sim.operator_time() if self.sim is not None else 0.0)
             return LeaderPose(joints_rad=mapping.leader_joints(sample.joints_rad),
                               gripper=float(sample.gripper),
                               left_button=bool(sample.left_button),
@@ -94,7 +93,7 @@ class Rig:
             for cam in cfg.cameras
         }
         self.sim = SimulatedDevices(leader=leader_sim, follower=follower_sim, operator=operator,
-                                    scene=scene, clock_start=clock_start, time_scale=scale,
+                                    scene=scene, clock_start=time.monotonic(), time_scale=scale,
                                     camera_sources=sources)
         return sources
 
@@ -132,6 +131,10 @@ class Rig:
         except BaseException:
             self.disconnect()
             raise
+        if self.sim is not None:
+            # The synthetic operator's day starts once every device is up, so a slow connect
+            # (a loaded machine) does not eat into its first demonstration.
+            self.sim.clock_start = time.monotonic()
         self.connected = True
 
     def disconnect(self) -> None:
