@@ -86,6 +86,122 @@ def _cmd_demo(args) -> int:
     return run_demo(config_path=args.config, root=args.root, episodes=args.episodes)
 
 
+def _position_source_from(args, features: dict):
+    from app.offline import parse_slice, resolve_position_source
+
+    return resolve_position_source(
+        features,
+        ee_feature=args.ee_feature,
+        ee_columns=parse_slice(args.ee_slice) if args.ee_slice else None,
+        state_feature=args.state_feature,
+        joint_columns=parse_slice(args.joint_slice) if args.joint_slice else None,
+        joints_in_degrees=args.joints_in_degrees,
+        gripper=args.gripper,
+        gripper_max=args.gripper_max,
+    )
+
+
+def _selector_from(args, features: dict):
+    from app.offline import isr_settings_from_config, make_selector
+
+    settings = isr_settings_from_config(load_config(args.config), args.task)
+    return make_selector(
+        settings, _position_source_from(args, features), d_target=args.d_target, lambda_vel=args.lambda_vel,
+        lambda_acc=args.lambda_acc, keyframes=args.keyframes, gripper_threshold=args.gripper_threshold,
+        use_capture_times=False if args.frame_times else None)
+
+
+def _cmd_resample(args) -> int:
+    from app.offline import default_worker_count, read_source_info, resample_dataset
+
+    try:
+        info = read_source_info(args.src)
+        selector = _selector_from(args, info["features"])
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    workers = args.workers or default_worker_count()
+    config = load_config(args.config)
+    bar = None
+
+    def on_pending(pending: int, done: int) -> None:
+        nonlocal bar
+        if done:
+            print(f"{args.dst}: {done} episode(s) already standardized; {pending} to go", file=sys.stderr)
+        if not args.no_progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=pending, unit="episode", desc="resample", file=sys.stderr)
+
+    def progress(episode) -> None:
+        if bar is not None:
+            bar.set_postfix_str(f"episode {episode.episode_index}: kept {episode.kept}/{episode.total}")
+            bar.update(1)
+
+    try:
+        result = resample_dataset(args.src, args.dst, selector, workers=workers,
+                                  vcodec=args.vcodec or config.dataset.video_codec,
+                                  crf=args.crf if args.crf is not None else config.dataset.crf,
+                                  progress=progress, on_pending=on_pending)
+    finally:
+        if bar is not None:
+            bar.close()
+    ratio = f" ({result.kept_ratio:.1%})" if result.total_frames else ""
+    print(f"standardized {len(result.written)} episode(s) ({result.already_done} were already done) with "
+          f"{min(workers, max(1, len(result.written)))} worker(s): kept {result.kept_frames} of "
+          f"{result.total_frames} frames{ratio} in {result.seconds:.1f} s -> {result.dst}")
+    return 0
+
+
+def _cmd_report(args) -> int:
+    from app.report import build_report, find_dataset, parse_operators
+
+    try:
+        root = find_dataset(args.root)
+        from app.offline import read_source_info
+
+        info = read_source_info(root)
+        selector = _selector_from(args, info["features"])
+        operators = parse_operators(args.operators) if args.operators else None
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out = args.out or Path.cwd() / f"isr-report-{root.parent.name if root.name == 'raw' else root.name}"
+    report = build_report(root, out, selector, operator_field=args.operator_field, operators=operators,
+                          max_episodes=args.max_episodes, chord_m=args.chord_mm / 1000.0,
+                          dp_epsilon_m=args.dp_mm / 1000.0, uniform_step=args.uniform_step)
+    print(f"report on {report.episodes} episode(s) of {root}: {report.markdown}")
+    return 0
+
+
+def _add_selection_options(p) -> None:
+    """Where positions, gripper and ISR parameters come from (resample and report)."""
+    g = p.add_argument_group("positions and gripper")
+    g.add_argument("--ee-feature", default=None,
+                   help="end-effector position feature in metres (default: observation.ee_pos if present)")
+    g.add_argument("--ee-slice", default=None, metavar="START:STOP", help="its xyz columns (default 0:3)")
+    g.add_argument("--state-feature", default=None,
+                   help="joint feature for Piper forward kinematics (default when there is no ee feature: "
+                        "observation.state)")
+    g.add_argument("--joint-slice", default=None, metavar="START:STOP",
+                   help="the six Piper joints' columns in --state-feature (default 0:6)")
+    g.add_argument("--joints-in-degrees", action="store_true", help="joints are in degrees (default radians)")
+    g.add_argument("--gripper", default=None, metavar="FEATURE[:INDEX]|none",
+                   help="gripper signal (default: the column named 'gripper' of the state feature, if any)")
+    g.add_argument("--gripper-max", type=float, default=0.07,
+                   help="gripper value when fully open, in the feature's unit (default 0.07 m, the Piper stroke)")
+    i = p.add_argument_group("ISR parameters (default: the config's [isr] for its task)")
+    i.add_argument("--config", type=Path, default=None, help="config with [isr] sections (default: config/sim.toml)")
+    i.add_argument("--task", default=None, help="use [isr.tasks.TASK] of the config, e.g. push_t")
+    i.add_argument("--d-target", type=float, default=None)
+    i.add_argument("--lambda-vel", type=float, default=None)
+    i.add_argument("--lambda-acc", type=float, default=None)
+    i.add_argument("--keyframes", choices=("constrained", "reference", "none"), default=None)
+    i.add_argument("--gripper-threshold", type=float, default=None)
+    i.add_argument("--frame-times", action="store_true",
+                   help="time from frame_index / fps even if the dataset has capture_time_ns")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="isr-teleop", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -125,6 +241,37 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--root", type=Path, default=None)
     demo.add_argument("--episodes", type=int, default=3)
     demo.set_defaults(func=_cmd_demo)
+
+    res = sub.add_parser("resample", help="write the ISR-standardized copy of a LeRobot v3.0 dataset",
+                         description="Write the ISR-standardized copy of the LeRobot v3.0 dataset SRC_ROOT at "
+                                     "DST_ROOT. Resumable: rerun the same command after an interruption.")
+    res.add_argument("src", type=Path, metavar="SRC_ROOT", help="LeRobot v3.0 dataset directory (read only)")
+    res.add_argument("dst", type=Path, metavar="DST_ROOT", help="standardized copy (created, or continued)")
+    _add_selection_options(res)
+    res.add_argument("--workers", type=int, default=None, help="worker processes (default: usable CPUs)")
+    res.add_argument("--vcodec", default=None, help="video codec of the copy (default: the config's)")
+    res.add_argument("--crf", type=int, default=None, help="video quality (default: the config's)")
+    res.add_argument("--no-progress", action="store_true", help="no progress bar")
+    res.set_defaults(func=_cmd_resample)
+
+    rpt = sub.add_parser("report", help="compare ISR with other resamplers on a dataset (Markdown + PNG plots)",
+                         description="Compare ISR (reference and constrained keyframes), uniform Nx, "
+                                     "equal-chord and Douglas-Peucker waypoints on the episodes of ROOT.")
+    rpt.add_argument("root", type=Path, metavar="ROOT",
+                     help="LeRobot v3.0 dataset directory, or a recorder dataset directory holding raw/")
+    rpt.add_argument("--out", type=Path, default=None, help="output directory (default ./isr-report-NAME)")
+    _add_selection_options(rpt)
+    rpt.add_argument("--operator-field", default=None,
+                     help="what names each episode's operator: 'task' (the episode's task string) or a "
+                          "feature (its value on the first frame)")
+    rpt.add_argument("--operators", default=None, metavar="A,B,C",
+                     help="operators assigned cyclically by episode index (episode k -> name k mod n), e.g. "
+                          "steady,hesitant,hurried for the simulated rig")
+    rpt.add_argument("--max-episodes", type=int, default=None, help="only the first N episodes")
+    rpt.add_argument("--uniform-step", type=int, default=3, help="the uniform baseline keeps every Nth frame")
+    rpt.add_argument("--chord-mm", type=float, default=5.0, help="equal-chord spacing (default 5 mm)")
+    rpt.add_argument("--dp-mm", type=float, default=5.0, help="Douglas-Peucker tolerance (default 5 mm)")
+    rpt.set_defaults(func=_cmd_report)
     return parser
 
 

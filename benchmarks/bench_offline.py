@@ -1,0 +1,147 @@
+"""Benchmark of `isr-teleop resample`: episodes per second with one worker and with all workers.
+
+Usage:  .venv/bin/python benchmarks/bench_offline.py [--episodes 50] [--cache DIR] [--workers N]
+
+The 50-episode source dataset is synthetic but shaped like a recording of the simulated rig: the
+synthetic operator's motions (cycling steady / hesitant / hurried), both cameras rendered by
+`SimCameraSource.render`, written through `EpisodeDatasetWriter` (the recorder's writer). It is
+built once and cached (default: $TMPDIR/isr-bench-offline). Each measurement runs the real command
+line (`python -m app.cli resample`) in a fresh process on an empty destination, so process start-up
+and the lerobot/torch import of the parent and of every pool worker are counted, as a user pays them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+FPS = 30
+CAMERAS = ("front", "wrist")
+T0_NS = 1_700_000_000_000_000_000
+GRIPPER_STROKE_M = 0.07
+
+
+def synthetic_episode_frames(operator, episode_index: int, cameras: dict, kinematics, *, fps: int = FPS,
+                             task: str = "Pick up the red block and place it on the green target."):
+    """Frames of one episode as the recorder would add them: the operator's motion between its
+    start and stop presses, the follower exactly on the leader, both cameras rendered."""
+    from app.features import image_key
+
+    window = operator.episode_schedule(episode_index)
+    n = max(2, int(window.duration_s * fps))
+    for i in range(n):
+        sample = operator.sample(window.start_s + i / fps)
+        joints = np.asarray(sample.joints_rad, dtype=np.float64)
+        gripper_m = GRIPPER_STROKE_M * sample.gripper
+        state = np.append(joints, gripper_m).astype(np.float32)
+        tick_ns = T0_NS + int(round((window.start_s + i / fps) * 1e9))
+        frame = {
+            "observation.state": state,
+            "action": state.copy(),
+            "observation.ee_pos": kinematics.ee_positions(joints).astype(np.float32),
+            "capture_time_ns": np.array([tick_ns, tick_ns + 1_000_000] + [tick_ns + 2_000_000] * len(cameras),
+                                        dtype=np.int64),
+            "task": task,
+        }
+        for name, camera in cameras.items():
+            frame[image_key(name)] = camera.render(joints, gripper_m, frame_index=i)
+        yield frame
+
+
+def build_synthetic_source(root: Path, episodes: int, *, width: int = 640, height: int = 480,
+                           duration_scale: float = 0.3, seed: int = 0) -> Path:
+    """A raw dataset of `episodes` synthetic episodes at `root` (resumes a partial build)."""
+    from app.datasets import EpisodeDatasetWriter, episode_count
+    from app.features import build_features
+    from isr.kinematics import PiperKinematics
+    from sim_drivers.camera import SimCameraSource
+    from sim_drivers.operator import SyntheticOperator
+
+    kinematics = PiperKinematics()
+    operator = SyntheticOperator(seed=seed, idle_s=1.0, duration_scale=duration_scale, kinematics=kinematics)
+    cameras = {name: SimCameraSource(name, lambda: (np.zeros(6), 0.0), width=width, height=height,
+                                     kinematics=kinematics) for name in CAMERAS}
+    writer = EpisodeDatasetWriter(root, fps=FPS, features=build_features(CAMERAS, height, width),
+                                  encoder_threads=1, crf=23)
+    while episode_count(root) < episodes:
+        index = writer.open()
+        try:
+            for frame in synthetic_episode_frames(operator, index, cameras, kinematics):
+                writer.add_frame(frame)
+            writer.save()
+        finally:
+            writer.close()
+    return root
+
+
+def run_resample(src: Path, dst: Path, workers: int) -> tuple[float, str]:
+    if dst.exists():
+        shutil.rmtree(dst)
+    env = dict(os.environ, HF_HUB_OFFLINE="1")
+    command = [sys.executable, "-m", "app.cli", "resample", str(src), str(dst), "--workers", str(workers),
+               "--no-progress"]
+    start = time.perf_counter()
+    proc = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True)
+    seconds = time.perf_counter() - start
+    if proc.returncode != 0:
+        raise SystemExit(f"resample failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
+    return seconds, " ".join(["isr-teleop", *command[3:]])
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "isr-bench-offline")
+    parser.add_argument("--workers", type=int, default=None, help="'all workers' count (default: usable CPUs)")
+    parser.add_argument("--json", type=Path, default=None, help="also write the results here")
+    args = parser.parse_args()
+
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    from app.cli import quiet_ffmpeg
+    from app.datasets import committed_episodes
+    from app.offline import default_worker_count
+
+    quiet_ffmpeg()
+    src = args.cache / f"source-{args.episodes}"
+    start = time.perf_counter()
+    build_synthetic_source(src, args.episodes)
+    build_s = time.perf_counter() - start
+    rows = committed_episodes(src)
+    frames = sum(int(r["length"]) for r in rows)
+    all_workers = args.workers or default_worker_count()
+
+    results = []
+    for workers in sorted({1, all_workers}):
+        seconds, command = run_resample(src, args.cache / f"dst-{workers}", workers)
+        results.append({"workers": workers, "seconds": seconds, "episodes_per_s": len(rows) / seconds,
+                        "frames_per_s": frames / seconds, "command": command})
+
+    print(f"Source: {len(rows)} episodes, {frames} frames, 2 cameras 640x480 h264 at {FPS} fps "
+          f"({src}; built/checked in {build_s:.1f} s). Machine: nproc {os.cpu_count()}, "
+          f"usable CPUs {len(os.sched_getaffinity(0))}, load average {os.getloadavg()[0]:.2f}.\n")
+    print("| workers | wall time (s) | episodes/s | source frames/s | speed-up |")
+    print("|---:|---:|---:|---:|---:|")
+    base = results[0]["seconds"]
+    for r in results:
+        print(f"| {r['workers']} | {r['seconds']:.1f} | {r['episodes_per_s']:.2f} | {r['frames_per_s']:.0f} | "
+              f"{base / r['seconds']:.2f}x |")
+    print(f"\nCommand: `{results[-1]['command']}` (wall time includes process start-up and imports)")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
