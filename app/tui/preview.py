@@ -1,0 +1,109 @@
+"""What ISR did to one saved episode, computed from the two datasets on disk.
+
+The TUI shows it after each save: the end-effector speed of the raw frames over their capture
+time with the kept frames marked on it (so one sees ISR thin out pauses and slow stretches), and
+the ``isr.metrics.summarize`` figures of all raw frames ("before") and of the kept ones ("after").
+Reading and summarizing take a fraction of a second, so the TUI runs this in a worker thread.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from app.config import ISRSettings
+from app.features import (
+    CAPTURE_TIME_KEY,
+    EE_POS_KEY,
+    GRIPPER_STATE_COLUMN,
+    SOURCE_FRAME_INDEX_KEY,
+    STATE_KEY,
+    TICK_TIME_COLUMN,
+)
+from isr.metrics import ResampleSummary, summarize
+from isr.params import ISRParams
+
+
+@dataclass(frozen=True)
+class IsrPreview:
+    episode_index: int
+    fps: int
+    time_s: np.ndarray  # capture time of each raw frame, from the first
+    speed_m_s: np.ndarray  # end-effector speed at each raw frame
+    kept_indices: np.ndarray  # raw frames the standardized copy kept
+    before: ResampleSummary  # every raw frame
+    after: ResampleSummary  # the kept frames
+    meta: dict = field(default_factory=dict)  # this episode's entry of the copy's meta/isr.json
+
+    @property
+    def kept_time_s(self) -> np.ndarray:
+        return self.time_s[self.kept_indices]
+
+    @property
+    def kept_speed_m_s(self) -> np.ndarray:
+        return self.speed_m_s[self.kept_indices]
+
+    @property
+    def raw_frames(self) -> int:
+        return self.before.n_total
+
+    @property
+    def kept_frames(self) -> int:
+        return self.after.n_kept
+
+
+def isr_params(settings: ISRSettings) -> ISRParams:
+    """The ISR parameters the standardized copy was written with (as app.isr_worker builds them)."""
+    return ISRParams(d_target=settings.d_target, lambda_vel=settings.lambda_vel,
+                     lambda_acc=settings.lambda_acc, gripper_threshold=settings.gripper_threshold,
+                     gripper_merge_gap=settings.gripper_merge_gap)
+
+
+def frame_speeds(positions: np.ndarray, times_s: np.ndarray) -> np.ndarray:
+    """Speed at each frame: central differences over the (possibly uneven) capture times."""
+    if len(positions) < 2 or not np.all(np.diff(times_s) > 0):
+        return np.zeros(len(positions))
+    velocity = np.gradient(positions, times_s, axis=0)
+    return np.linalg.norm(velocity, axis=1)
+
+
+def build_preview(episode_index: int, positions, times_s, kept_indices, gripper, *, params: ISRParams,
+                  fps: int, meta: dict | None = None) -> IsrPreview:
+    """The preview of one episode from its raw EE path (m), capture times (s) and kept frame indices."""
+    positions = np.asarray(positions, dtype=np.float64)
+    times_s = np.asarray(times_s, dtype=np.float64)
+    kept = np.sort(np.asarray(kept_indices, dtype=np.int64))
+    everything = np.arange(len(positions))
+    before = summarize(positions, times_s, everything, gripper, params=params)
+    after = summarize(positions, times_s, kept, gripper, params=params)
+    return IsrPreview(episode_index=episode_index, fps=fps, time_s=times_s,
+                      speed_m_s=frame_speeds(positions, times_s), kept_indices=kept, before=before, after=after,
+                      meta=dict(meta or {}))
+
+
+def _capture_times_s(columns: dict, length: int, fps: int) -> np.ndarray:
+    """Tick times relative to the first frame; frame_index / fps if they are missing or not increasing
+    (the same fallback the ISR selector uses)."""
+    if CAPTURE_TIME_KEY in columns:
+        ticks = np.asarray(columns[CAPTURE_TIME_KEY])[:, TICK_TIME_COLUMN].astype(np.int64)
+        if ticks.size < 2 or np.all(np.diff(ticks) > 0):
+            return (ticks - ticks[0]).astype(np.float64) / 1e9
+    return np.arange(length, dtype=np.float64) / fps
+
+
+def load_preview(raw_dir: str | Path, isr_dir: str | Path, episode_index: int, *, isr: ISRSettings,
+                 gripper_max_m: float) -> IsrPreview:
+    """Reads episode ``episode_index`` from both datasets (its standardized copy must be finished)."""
+    from app.standardize import read_episode, read_isr_meta
+
+    raw = read_episode(raw_dir, episode_index)
+    copy = read_episode(isr_dir, episode_index)
+    positions = np.asarray(raw.columns[EE_POS_KEY], dtype=np.float64)
+    opening = np.asarray(raw.columns[STATE_KEY], dtype=np.float64)[:, GRIPPER_STATE_COLUMN]
+    gripper = np.clip(opening / gripper_max_m, 0.0, 1.0)
+    kept = np.asarray(copy.columns[SOURCE_FRAME_INDEX_KEY]).reshape(-1)
+    meta = read_isr_meta(isr_dir)["episodes"].get(str(episode_index), {})
+    return build_preview(episode_index, positions, _capture_times_s(raw.columns, raw.length, raw.fps), kept,
+                         gripper, params=isr_params(isr), fps=raw.fps, meta=meta)

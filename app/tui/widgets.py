@@ -1,0 +1,518 @@
+"""The small widgets of the operator's screen.
+
+Each widget holds one reactive *view*: an immutable, already rounded value built from the session
+snapshot. Textual re-renders a widget only when its view changes, so the 10 Hz refresh costs
+little while nothing moves. The ``*_view`` functions build those values and are pure.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from rich.table import Table
+from rich.text import Text
+from textual.app import ComposeResult
+from textual.containers import Horizontal, Vertical
+from textual.reactive import reactive
+from textual.widgets import ProgressBar, Static
+from textual_plotext import PlotextPlot
+
+from app.tui.preview import IsrPreview
+
+STATE_LABELS = {
+    "connecting": "CONNECTING…",
+    "disconnected": "DISCONNECTED",
+    "idle": "IDLE",
+    "engaging": "ENGAGING",
+    "teleop": "TELEOP",
+    "recording": "● RECORDING",
+    "saving": "SAVING",
+    "estop": "E-STOP",
+    "closing": "CLOSING",
+    "failed": "START-UP FAILED",
+}
+
+# Share of a joint's range: closer to a limit than this is shown as a warning / as an error.
+NEAR_LIMIT_FRACTION = 0.08
+AT_LIMIT_FRACTION = 0.02
+
+
+def format_duration(seconds: float) -> str:
+    seconds = max(0.0, float(seconds))
+    minutes, rest = divmod(seconds, 60.0)
+    return f"{int(minutes):02d}:{rest:04.1f}"
+
+
+def format_age(seconds: float | None) -> str:
+    if seconds is None or not math.isfinite(seconds):
+        return "none yet"
+    if seconds < 1.0:
+        return f"{seconds * 1e3:.0f} ms"
+    return f"{seconds:.1f} s"
+
+
+def format_ratio(value: float | None) -> str:
+    if value is None or not math.isfinite(value):
+        return "—"
+    return f"{value:.1%}"
+
+
+# ------------------------------------------------------------------ session state
+class StateBanner(Static):
+    """The session state in large letters, coloured by state, with the episode timer."""
+
+    state: reactive[str] = reactive("connecting")
+    timer: reactive[str] = reactive("")
+
+    def watch_state(self, old: str, new: str) -> None:
+        self.remove_class(f"state-{old}")
+        self.add_class(f"state-{new}")
+
+    def render(self) -> Text:
+        label = STATE_LABELS.get(self.state, self.state.upper())
+        text = Text(label, style="bold")
+        if self.timer:
+            text.append(f"  {self.timer}")
+        return text
+
+
+@dataclass(frozen=True)
+class SessionFiguresView:
+    task: str = ""
+    loop_hz: float = 0.0
+    period_error_p99_ms: float = 0.0
+    overruns: int = 0
+    saved_episodes: int = 0
+    isr_pending: int = 0
+
+
+class SessionFigures(Static):
+    """Task, control-loop rate and period error, saved and pending counts."""
+
+    view: reactive[SessionFiguresView] = reactive(SessionFiguresView)
+
+    def render(self) -> Text:
+        v = self.view
+        text = Text(no_wrap=True, overflow="ellipsis")
+        text.append("task   ", style="dim")
+        text.append(v.task or "—")
+        text.append("\nloop   ", style="dim")
+        text.append(f"{v.loop_hz:.1f} Hz", style="bold")
+        text.append(" · p99 error ", style="dim")
+        text.append(f"{v.period_error_p99_ms:.1f} ms")
+        text.append(" · overruns ", style="dim")
+        text.append(str(v.overruns), style="bold red" if v.overruns else "")
+        text.append("\nsaved  ", style="dim")
+        text.append(str(v.saved_episodes), style="bold")
+        text.append(" · ISR copies pending ", style="dim")
+        text.append(str(v.isr_pending), style="bold yellow" if v.isr_pending else "")
+        return text
+
+
+# ------------------------------------------------------------------ rig status
+@dataclass(frozen=True)
+class DeviceRow:
+    name: str
+    health: str  # ok | warn | fault
+    status: str
+    rate: str
+    age: str
+    errors: str
+    identity: str
+    problem: str = ""  # the driver's own words for what is wrong (last error, stale reason)
+
+
+HEALTH_STYLES = {"ok": "green", "warn": "yellow", "fault": "bold red"}
+
+
+class RigStatus(Static):
+    """Leader, follower and each camera: health, rate, sample age, error counters, identity."""
+
+    rows: reactive[tuple[DeviceRow, ...]] = reactive(tuple)
+
+    def render(self) -> Table:
+        table = Table(box=None, expand=True, padding=(0, 1), header_style="dim")
+        table.add_column("device", no_wrap=True)
+        table.add_column("status", no_wrap=True)
+        table.add_column("rate", justify="right", no_wrap=True)
+        table.add_column("age", justify="right", no_wrap=True)
+        table.add_column("errors", ratio=1, overflow="fold")
+        table.add_column("serial / firmware", no_wrap=True)
+        for row in self.rows:
+            style = HEALTH_STYLES.get(row.health, "")
+            table.add_row(row.name, Text(row.status, style=style), row.rate, row.age, row.errors, row.identity)
+        if not self.rows:
+            table.add_row("—", "not connected", "", "", "", "")
+        return table
+
+
+# ------------------------------------------------------------------ joints
+@dataclass(frozen=True)
+class JointRow:
+    name: str
+    lo: float
+    hi: float
+    leader: float | None  # the leader's pose mapped into follower joint space
+    command: float | None  # what the follower is commanded (after clamping and the step limit)
+    follower: float | None  # measured
+
+
+def limit_level(value: float | None, lo: float, hi: float) -> str:
+    """'ok', 'near' or 'at' a limit, by distance as a share of the range."""
+    if value is None or not math.isfinite(value):
+        return "ok"
+    span = hi - lo
+    margin = min(value - lo, hi - value) / span if span > 0 else 0.0
+    if margin <= AT_LIMIT_FRACTION:
+        return "at"
+    if margin <= NEAR_LIMIT_FRACTION:
+        return "near"
+    return "ok"
+
+
+LIMIT_STYLES = {"ok": "", "near": "bold yellow", "at": "bold red"}
+GAUGE_WIDTH = 11
+
+
+def gauge(value: float | None, lo: float, hi: float, width: int = GAUGE_WIDTH) -> Text:
+    """Where the value sits between the limits: ``[······●·······]``."""
+    cells = ["·"] * width
+    level = limit_level(value, lo, hi)
+    if value is not None and math.isfinite(value) and hi > lo:
+        position = round((min(max(value, lo), hi) - lo) / (hi - lo) * (width - 1))
+        cells[position] = "●"
+    text = Text("[", style="dim")
+    text.append("".join(cells), style=LIMIT_STYLES[level] or "cyan")
+    text.append("]", style="dim")
+    return text
+
+
+class JointPanel(Static):
+    """Leader (mapped), command and follower side by side, with each joint's limits."""
+
+    rows: reactive[tuple[JointRow, ...]] = reactive(tuple)
+
+    def render(self) -> Table:
+        table = Table(box=None, expand=True, padding=(0, 1), header_style="dim")
+        for name, style in (("joint", ""), ("min", "dim"), ("leader", ""), ("command", ""), ("follower", ""),
+                            ("max", "dim")):
+            table.add_column(name, justify="left" if name == "joint" else "right", style=style, no_wrap=True)
+        table.add_column("within limits", justify="center", no_wrap=True)
+        for row in self.rows:
+            digits = 4 if row.name == "gripper" else 3
+
+            def cell(value: float | None) -> Text:
+                if value is None or not math.isfinite(value):
+                    return Text("—", style="dim")
+                return Text(f"{value:+.{digits}f}", style=LIMIT_STYLES[limit_level(value, row.lo, row.hi)])
+
+            table.add_row(row.name, f"{row.lo:+.{digits}f}", cell(row.leader), cell(row.command),
+                          cell(row.follower), f"{row.hi:+.{digits}f}", gauge(row.follower, row.lo, row.hi))
+        return table
+
+
+# ------------------------------------------------------------------ episodes
+@dataclass(frozen=True)
+class EpisodeRow:
+    number: int
+    episode_index: int | None
+    duration_s: float
+    raw_frames: int
+    isr_frames: int | None
+    kept_ratio: float | None
+    state: str
+    copy: str  # the standardized copy: — | queued | writing n/m | written | failed
+    message: str = ""
+
+
+EPISODE_STATE_STYLES = {"recording": "bold red", "saving": "yellow", "saved": "green", "discarded": "dim",
+                        "aborted": "bold red", "failed": "bold red"}
+
+
+class EpisodeTable(Static):
+    """The episodes of this session, newest last."""
+
+    rows: reactive[tuple[EpisodeRow, ...]] = reactive(tuple)
+    max_rows = 12
+
+    def render(self) -> Table:
+        table = Table(box=None, expand=True, padding=(0, 1), header_style="dim")
+        for name, justify in (("#", "right"), ("index", "right"), ("length", "right"), ("raw", "right"),
+                              ("ISR", "right"), ("kept", "right"), ("state", "left"), ("ISR copy", "left")):
+            table.add_column(name, justify=justify, no_wrap=True)
+        table.add_column("note", ratio=1, overflow="ellipsis", no_wrap=True)
+        rows = self.rows[-self.max_rows:]
+        for row in rows:
+            table.add_row(
+                str(row.number),
+                "—" if row.episode_index is None else str(row.episode_index),
+                format_duration(row.duration_s),
+                str(row.raw_frames),
+                "—" if row.isr_frames is None else str(row.isr_frames),
+                format_ratio(row.kept_ratio),
+                Text(row.state, style=EPISODE_STATE_STYLES.get(row.state, "")),
+                Text(row.copy, style="green" if row.copy == "written" else ""),
+                Text(row.message, style="dim"),
+            )
+        if not rows:
+            table.add_row("", "", "", "", "", "", Text("no episode yet", style="dim"), "", "")
+        return table
+
+
+class CopyProgress(Horizontal):
+    """Progress of the standardized copy being written; hidden while none is."""
+
+    def compose(self) -> ComposeResult:
+        yield Static(id="copy-label")
+        yield ProgressBar(total=1, show_eta=False, id="copy-bar")
+
+    def show(self, episode_index: int | None, done: int, total: int, pending: int) -> None:
+        name = "episode" if episode_index is None else f"episode {episode_index}"
+        label = f"writing the standardized copy of {name}: {done}/{total} frames"
+        if pending > 1:
+            label += f" ({pending} pending)"
+        self.query_one("#copy-label", Static).update(label)
+        self.query_one("#copy-bar", ProgressBar).update(total=max(total, 1), progress=done)
+        self.display = True
+
+    def hide(self) -> None:
+        self.display = False
+
+
+# ------------------------------------------------------------------ the ISR preview
+def preview_figures(preview: IsrPreview) -> Table:
+    before, after = preview.before, preview.after
+    table = Table(box=None, padding=(0, 1), header_style="dim")
+    table.add_column("")
+    table.add_column("raw", justify="right")
+    table.add_column("ISR", justify="right")
+
+    def num(value: float | None, fmt: str) -> str:
+        return "—" if value is None or not math.isfinite(value) else format(value, fmt)
+
+    table.add_row("frames", str(before.n_total), str(after.n_kept))
+    table.add_row("kept ratio", "", Text(format_ratio(after.kept_ratio), style="bold"))
+    table.add_row("spacing CV", num(before.spacing_cv, ".2f"), num(after.spacing_cv, ".2f"))
+    table.add_row("pause fraction", format_ratio(before.pause_fraction), format_ratio(after.pause_fraction))
+    table.add_row("mean step", num(before.mean_step_m * 1e3, ".1f") + " mm",
+                  num(after.mean_step_m * 1e3, ".1f") + " mm")
+    retention = ("no events" if after.n_gripper_events == 0
+                 else f"{format_ratio(after.gripper_event_retention)} of {after.n_gripper_events}")
+    table.add_row("gripper events kept", "", retention)
+    table.add_row("max deviation", "", num(after.max_deviation_m * 1e3, ".1f") + " mm")
+    table.add_row("info / d_target", "", num(after.segment_info_over_target, ".2f"))
+    return table
+
+
+class IsrPreviewPanel(Vertical):
+    """EE speed over time, raw vs kept, and the isr.metrics figures of the last saved episode."""
+
+    def compose(self) -> ComposeResult:
+        with Horizontal(id="preview-body"):
+            yield PlotextPlot(id="speed-plot")
+            yield Static(id="preview-figures")
+        yield Static("The ISR preview appears here once an episode's standardized copy is written.",
+                     id="preview-note")
+
+    def on_mount(self) -> None:
+        self.query_one("#preview-body").display = False
+
+    def show_message(self, message: str) -> None:
+        self.query_one("#preview-note", Static).update(message)
+
+    def show(self, preview: IsrPreview) -> None:
+        self.border_title = f"ISR preview · episode {preview.episode_index}"
+        plot = self.query_one("#speed-plot", PlotextPlot)
+        plt = plot.plt
+        plt.clear_figure()
+        plt.title("end-effector speed (m/s) over capture time (s)")
+        if len(preview.time_s):
+            plt.plot(preview.time_s.tolist(), preview.speed_m_s.tolist(), label="raw frames",
+                     marker="braille", color="blue")
+        if len(preview.kept_indices):
+            plt.scatter(preview.kept_time_s.tolist(), preview.kept_speed_m_s.tolist(),
+                        label="kept by ISR", marker="●", color="orange")
+        plot.refresh()
+        self.query_one("#preview-figures", Static).update(preview_figures(preview))
+        cost = preview.meta.get("cost")
+        note = (f"kept {preview.kept_frames} of {preview.raw_frames} frames"
+                + (f" · DP cost {cost:.3f}" if isinstance(cost, (int, float)) else "")
+                + (f" · keyframes {preview.meta['keyframes']}" if preview.meta.get("keyframes") else ""))
+        self.show_message(note)
+        self.query_one("#preview-body").display = True
+
+
+# ------------------------------------------------------------------ messages and alerts
+FAULT_WORDS = ("aborted", "stale", "failed", "lost", "EMERGENCY", "error", "could not", "cannot", "ignored")
+
+
+def is_fault(message: str) -> bool:
+    return any(word in message for word in FAULT_WORDS)
+
+
+class MessageLog(Static):
+    """The session's latest messages, faults highlighted."""
+
+    lines: reactive[tuple[str, ...]] = reactive(tuple)
+    max_lines = 6
+
+    def render(self) -> Text:
+        text = Text(no_wrap=True, overflow="ellipsis")
+        for i, line in enumerate(self.lines[-self.max_lines:]):
+            if i:
+                text.append("\n")
+            text.append(line, style="bold red" if is_fault(line) else "")
+        return text
+
+
+class AlertBar(Static):
+    """What is wrong right now and what to do about it; hidden while all is well."""
+
+    alerts: reactive[tuple[str, ...]] = reactive(tuple)
+
+    def watch_alerts(self, alerts: tuple[str, ...]) -> None:
+        self.display = bool(alerts)
+
+    def render(self) -> Text:
+        return Text("\n".join(f"⚠ {alert}" for alert in self.alerts))
+
+
+# ------------------------------------------------------------------ views from the session
+JOINT_FEEDBACK_ID = 0x2A5  # the follower's first joint-feedback frame: its rate is the feedback rate
+
+
+def _nonzero(counters: dict[str, int]) -> str:
+    shown = [f"{name} {value}" for name, value in counters.items() if value]
+    return ", ".join(shown) if shown else "none"
+
+
+def leader_row(leader) -> DeviceRow:
+    if leader is None:
+        return DeviceRow("leader", "fault", "not connected", "", "", "", "")
+    stats = leader.stats()
+    try:
+        info = leader.info
+        identity = f"{info.serial or 'no serial'} · fw {info.firmware or '?'} {info.protocol}"
+    except Exception:  # noqa: BLE001 - no version read yet
+        identity = "—"
+    if not stats.connected:
+        health, status = "fault", "disconnected"
+    elif stats.stale:
+        health, status = "fault", "stale"
+    else:
+        health, status = "ok", "connected"
+    errors = _nonzero({"timeouts": stats.timeouts, "resyncs": stats.resyncs,
+                       "rejected": stats.rejected_implausible, "port errors": stats.port_errors,
+                       "reconnects": stats.reconnects})
+    return DeviceRow("leader", health, status, f"{stats.achieved_hz:.0f} Hz", format_age(stats.sample_age_s),
+                     errors, identity, stats.last_error or "")
+
+
+def follower_row(follower, channel: str) -> DeviceRow:
+    if follower is None:
+        return DeviceRow("follower", "fault", "not connected", "", "", "", "")
+    state = follower.state()
+    stats = follower.stats()
+    if not getattr(follower, "connected", True):
+        health, status = "fault", "disconnected"
+    elif state.stale:
+        health, status = "fault", "no feedback"
+    elif state.estopped:
+        health, status = "warn", "e-stopped"
+    else:
+        health, status = "ok", "connected"
+    errors = _nonzero({"malformed": stats.malformed_frames, "error frames": stats.error_frames,
+                       "send errors": stats.send_errors, "receive errors": stats.bus_receive_errors,
+                       "clamped": stats.clamped_commands, "refused": stats.refused_commands})
+    rate = state.rates_hz.get(JOINT_FEEDBACK_ID, 0.0)
+    return DeviceRow("follower", health, status, f"{rate:.0f} Hz", format_age(state.feedback_age_s), errors,
+                     f"fw {follower.firmware} · {channel}", state.stale_reason or stats.last_send_error or "")
+
+
+def camera_row(name: str, camera, settings) -> DeviceRow:
+    if camera is None:
+        return DeviceRow(f"camera {name}", "fault", "not connected", "", "", "", "")
+    stats = camera.stats()
+    health = {"streaming": "ok", "starting": "warn"}.get(stats.status, "fault")
+    errors = _nonzero({"dropped": stats.dropped})
+    identity = "—"
+    if settings is not None:
+        identity = settings.backend + (f" SN {settings.serial}" if settings.serial else
+                                       f" {settings.device}" if settings.device is not None else "")
+    return DeviceRow(f"camera {name}", health, stats.status, f"{stats.achieved_fps:.0f} fps",
+                     format_age(stats.latest_age_s), errors, identity, stats.last_error or "")
+
+
+def rig_rows(rig, config) -> tuple[DeviceRow, ...]:
+    rows = [leader_row(rig.leader), follower_row(rig.follower, config.follower.channel)]
+    for cam in config.cameras:
+        rows.append(camera_row(cam.name, rig.cameras.get(cam.name), cam))
+    return tuple(rows)
+
+
+def rig_alerts(rows: tuple[DeviceRow, ...], state: str) -> tuple[str, ...]:
+    """One line per fault, saying what happened and what to do."""
+    out = []
+    if state == "estop":
+        out.append("EMERGENCY STOP: the follower is stopped. Press r to reset, then e to engage.")
+    for row in rows:
+        if row.health != "fault" or row.status == "not connected":
+            continue
+        why = f" ({row.problem})" if row.problem else ""
+        if row.name == "leader":
+            out.append(f"leader {row.status}{why}, last sample {row.age} ago: the follower holds its pose — "
+                       "check the leader's USB cable and power.")
+        elif row.name == "follower":
+            out.append(f"follower: {row.status}{why}: recording aborts while feedback is lost — check the CAN "
+                       "cable and the arm's power; press r if it e-stopped.")
+        else:
+            out.append(f"{row.name} {row.status}{why}: recording aborts until it streams again — check its "
+                       "cable, then press c to reconnect it.")
+    return tuple(out)
+
+
+def joint_rows(snapshot, mapping, safety, gripper_settings) -> tuple[JointRow, ...]:
+    def values(array, i):
+        return None if array is None else round(float(array[i]), 4)
+
+    mapped = None
+    if snapshot.leader_joints is not None:
+        mapped = mapping.follower_joints(snapshot.leader_joints)
+    rows = []
+    for i in range(6):
+        rows.append(JointRow(f"J{i + 1}", safety.joint_min_rad[i], safety.joint_max_rad[i], values(mapped, i),
+                             values(snapshot.command_joints, i), values(snapshot.follower_joints, i)))
+
+    def metres(value):
+        return None if value is None else round(float(value), 5)
+
+    leader_gripper = None if snapshot.leader_gripper is None else mapping.follower_gripper(snapshot.leader_gripper)
+    rows.append(JointRow("gripper", gripper_settings.stroke_min_m, gripper_settings.stroke_max_m,
+                         metres(leader_gripper), metres(snapshot.command_gripper),
+                         metres(snapshot.follower_gripper)))
+    return tuple(rows)
+
+
+def episode_rows(snapshot) -> tuple[EpisodeRow, ...]:
+    progress = snapshot.isr_progress
+    writing_index = None
+    if progress is not None:
+        writing_index = progress[0]
+        if writing_index is None:  # the copy in progress is the oldest saved one still without a copy
+            waiting = [r.episode_index for r in snapshot.episodes if r.state == "saved" and r.isr_frames is None]
+            writing_index = min(waiting) if waiting else None
+    rows = []
+    for r in snapshot.episodes:
+        if r.state != "saved":
+            copy = "—"
+        elif r.isr_frames is not None:
+            copy = "written"
+        elif progress is not None and r.episode_index == writing_index:
+            copy = f"writing {progress[1]}/{progress[2]}"
+        else:
+            copy = "queued"
+        rows.append(EpisodeRow(r.number, r.episode_index, round(r.duration_s, 1), r.frames, r.isr_frames,
+                               None if r.kept_ratio is None else round(r.kept_ratio, 4), r.state, copy,
+                               r.message))
+    return tuple(rows)
