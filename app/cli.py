@@ -80,6 +80,12 @@ def _cmd_replay(args) -> int:
                       dry_run=args.dry_run)
 
 
+def _cmd_tui(args) -> int:
+    from app.tui.app import run_tui
+
+    return run_tui(_config_from(args))
+
+
 def _cmd_demo(args) -> int:
     from app.demo import run_demo
 
@@ -235,6 +241,10 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--config", type=Path, default=None, help="rig config (default: the simulated rig)")
     rep.add_argument("--dry-run", action="store_true", help="check and print without moving")
     rep.set_defaults(func=_cmd_replay)
+
+    tui = sub.add_parser("tui", help="record episodes from the operator's terminal UI")
+    add_common(tui)
+    tui.set_defaults(func=_cmd_tui)
 
     demo = sub.add_parser("demo", help="record three simulated episodes and print what was written")
     demo.add_argument("--config", type=Path, default=None)
