@@ -38,7 +38,8 @@ def test_report_measures_every_method(report):
     assert methods["uniform"]["kept_ratio"] == pytest.approx(expected_uniform)
     assert 0 < methods["isr_constrained"]["kept_ratio"] < 1
     assert methods["douglas_peucker"]["max_deviation_m"] <= 0.005 + 1e-9  # DP's own guarantee
-    assert methods["equal_chord"]["pause_fraction"] == 0.0  # no kept step is shorter than 5 mm
+    # Every kept step is >= 5 mm except, at most, the one into the always-kept last frame.
+    assert methods["equal_chord"]["pause_fraction"] <= max(1 / (n * 0.05) for n in frames)
     # Constrained ISR passes through every gripper change.
     assert methods["isr_constrained"]["gripper_event_retention"] == 1.0
     for episode in numbers["per_episode"]:
