@@ -1,0 +1,972 @@
+"""Recording benchmark on the simulated rig: this application's write path beside LeRobot's default.
+
+Prints a Markdown report (command line, machine, one column per write path and episode length).
+Usage:  .venv/bin/python benchmarks/bench_record.py [--durations 30,120,300 | --quick] [--json out.json]
+
+Setup: the simulated rig of `config/sim.toml` (two 640x480 cameras at 30 Hz, the Alicia-D leader on a
+pty, the Piper on a python-can virtual bus). The synthetic operator keeps moving the arm (so the
+cameras see motion, as in a demonstration), but its button presses are ignored: the benchmark starts
+and saves every episode itself, at exactly the requested length. Each write path runs in its own
+worker process, so memory and CPU figures are not mixed, and records one unreported warm-up episode
+first (first-use costs such as creating the dataset are not what a long session pays per episode).
+
+Write paths:
+- **isr-teleop**: `app.session.Session` as the daemon runs it: the 30 Hz control tick queues one
+  frame per tick to the raw-writer thread (streaming encoding), `save` commits the episode, and the
+  standardized (ISR) copy is written by the background worker process. The next episode starts only
+  after that copy is done, so every figure belongs to one episode.
+- **LeRobot default**: the same Session and rig do the teleoperation (the tick maps the leader to
+  the follower, not recording), and a separate 30 Hz loop with absolute deadlines reads follower
+  state, command and both cameras' latest frames and calls `LeRobotDataset.add_frame` per tick, on
+  a dataset made as lerobot-record makes it: `LeRobotDataset.create(use_videos=True,
+  image_writer_threads=4 per camera, streaming_encoding=False)` with the default RGB encoder
+  (libsvtav1), so every frame becomes a PNG during recording and `save_episode()` encodes the AV1
+  videos. The loop calls `save_episode()` itself, as lerobot-record does: the next episode cannot
+  start before it returns.
+
+Measured per episode:
+- loop period error p50/p99/max and overruns (the tick is late by more than a period), from the
+  episode's `EpisodeTiming`;
+- camera frames skipped (captured, never recorded) and repeated (a tick recorded the previous
+  frame again), from the timing; plus the cameras' own `dropped` counter (skipped by the source +
+  overwritten unread) over the episode;
+- save-to-ready: save pressed -> the writer can start the next episode (`EpisodeRecord.save_latency_s`
+  for isr-teleop, `save_episode()` duration for LeRobot), and, for isr-teleop, save pressed -> the
+  copy worker reports the standardized copy of this episode done;
+- CPU in cores (CPU seconds / wall seconds) of the worker process and its children, while recording
+  and from save to ready (LeRobot) or to copy done (isr-teleop): getrusage(RUSAGE_SELF) and
+  (RUSAGE_CHILDREN, which holds reaped children such as LeRobot's encoding pool) deltas, plus
+  /proc/<pid>/stat of children still alive (the copy worker never exits during a run); and the CPU
+  other processes on the machine used meanwhile (/proc/stat busy time minus ours);
+- RSS: /proc/self/status VmRSS every 0.5 s; peak while recording, at 10 s and at the end of the
+  episode (is memory flat in episode length?); and the peak of its RSS + its children's private
+  memory (smaps_rollup) through the save: forked children share pages RSS would count twice.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import platform
+import resource
+import shlex
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(1, str(REPO / "tests"))  # recording_helpers.sim_config: the rig on its own CAN channel
+
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+PAGE_KB = os.sysconf("SC_PAGE_SIZE") // 1024
+MODES = ("isr-teleop", "lerobot")
+MODE_TITLES = {"isr-teleop": "isr-teleop", "lerobot": "LeRobot default"}
+RSS_SAMPLE_S = 0.5
+RSS_REFERENCE_S = 10.0
+# Targets of the recording path (printed beside the numbers).
+TARGET_P99_MS = 2.0
+TARGET_SAVE_TO_READY_S = 1.0
+# RSS counts as flat when the end of an episode is within this much of its 10 s value, and the
+# longest episode ends within this much of the shortest one.
+FLAT_RSS_MB = 50.0
+# Other processes using more than this many cores on average means the numbers are not clean.
+OTHER_LOAD_CORES = 0.2
+
+
+# ====================================================================================
+# Measurement helpers
+# ====================================================================================
+
+
+def _stat_cpu_s(pid: int) -> float | None:
+    """utime + stime + cutime + cstime of a live process (its reaped children included)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = stat[stat.rindex(")") + 2 :].split()  # the name (field 2) may contain spaces
+    return sum(int(v) for v in fields[11:15]) / CLK_TCK  # fields 14-17 of proc(5)
+
+
+def _rss_mb(pid: int | str = "self") -> float | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def _private_mb(pid: int | str = "self") -> float | None:
+    """Private (unshared) memory of a process: what a child adds on top of its parent. RSS would
+    count a forked child's pages shared with the parent (LeRobot's encoding pool) twice, and PSS
+    depends on unrelated processes mapping the same libraries."""
+    try:
+        total = 0
+        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+            if line.startswith(("Private_Clean:", "Private_Dirty:")):
+                total += int(line.split()[1])
+        return total / 1024
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def descendants(pid: int | None = None) -> list[int]:
+    """Live child processes of `pid` (default: this process), recursively."""
+    pid = os.getpid() if pid is None else pid
+    out: list[int] = []
+    stack = [pid]
+    while stack:
+        parent = stack.pop()
+        try:
+            tasks = os.listdir(f"/proc/{parent}/task")
+        except OSError:
+            continue
+        for tid in tasks:
+            try:
+                kids = Path(f"/proc/{parent}/task/{tid}/children").read_text().split()
+            except OSError:
+                continue
+            for kid in map(int, kids):
+                if kid not in out:
+                    out.append(kid)
+                    stack.append(kid)
+    return out
+
+
+def host_busy_s() -> float | None:
+    """Busy CPU seconds of the whole machine since boot (/proc/stat), to see competing load."""
+    try:
+        fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    except (OSError, ValueError):
+        return None
+    idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
+    return (sum(fields[:8]) - idle) / CLK_TCK  # guest time is already counted in user/nice
+
+
+class CpuMeter:
+    """CPU seconds of this process and all its children between start() and stop()."""
+
+    def __init__(self) -> None:
+        self.t0 = time.monotonic()
+        self.self0 = resource.getrusage(resource.RUSAGE_SELF)
+        self.reaped0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        self.live0 = {pid: cpu for pid in descendants() if (cpu := _stat_cpu_s(pid)) is not None}
+        self.host0 = host_busy_s()
+
+    def stop(self) -> dict:
+        wall = time.monotonic() - self.t0
+        self_ru = resource.getrusage(resource.RUSAGE_SELF)
+        reaped = resource.getrusage(resource.RUSAGE_CHILDREN)
+        live = {pid: cpu for pid in descendants() if (cpu := _stat_cpu_s(pid)) is not None}
+        own = (self_ru.ru_utime + self_ru.ru_stime) - (self.self0.ru_utime + self.self0.ru_stime)
+        children = (reaped.ru_utime + reaped.ru_stime) - (self.reaped0.ru_utime + self.reaped0.ru_stime)
+        for pid, cpu in live.items():
+            children += cpu - self.live0.get(pid, 0.0)
+        for pid, cpu in self.live0.items():
+            if pid not in live:  # reaped meanwhile: RUSAGE_CHILDREN holds its whole lifetime
+                children -= cpu
+        host1 = host_busy_s()
+        total = own + max(children, 0.0)
+        others = None
+        if self.host0 is not None and host1 is not None and wall > 0:
+            others = max(0.0, (host1 - self.host0) - total) / wall
+        return {
+            "wall_s": wall,
+            "self_cores": own / wall if wall > 0 else None,
+            "children_cores": max(children, 0.0) / wall if wall > 0 else None,
+            "cores": total / wall if wall > 0 else None,
+            "other_processes_cores": others,
+        }
+
+
+class RssSampler:
+    """VmRSS of this process and of its children every `interval` s, from a daemon thread."""
+
+    def __init__(self, interval: float = RSS_SAMPLE_S) -> None:
+        self.interval = interval
+        # (t, VmRSS of this process, VmRSS of this process + private memory of its children), MB
+        self.samples: list[tuple[float, float, float]] = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="rss-sampler", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+
+    def sample(self) -> None:
+        own = _rss_mb() or 0.0
+        tree = own + sum(_private_mb(pid) or 0.0 for pid in descendants())
+        with self._lock:
+            self.samples.append((time.monotonic(), own, tree))
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.sample()
+            self._stop.wait(self.interval)
+
+    def window(self, t0: float, t1: float) -> list[tuple[float, float, float]]:
+        with self._lock:
+            return [s for s in self.samples if t0 <= s[0] <= t1]
+
+
+def rss_summary(sampler: RssSampler, t_start: float, t_save: float, t_done: float) -> dict:
+    recording = sampler.window(t_start, t_save)
+    through_save = sampler.window(t_start, t_done)
+    out = {"samples": len(recording), "peak_mb": None, "at_ref_mb": None, "ref_s": None, "end_mb": None,
+           "peak_with_children_mb": None}
+    if not recording:
+        return out
+    out["peak_mb"] = max(s[1] for s in recording)
+    out["end_mb"] = recording[-1][1]
+    # The 10 s value, or the middle of a shorter episode.
+    ref = min(RSS_REFERENCE_S, (t_save - t_start) / 2)
+    out["ref_s"] = ref
+    out["at_ref_mb"] = min(recording, key=lambda s: abs(s[0] - t_start - ref))[1]
+    out["peak_with_children_mb"] = max(s[2] for s in through_save)
+    return out
+
+
+def late_ticks(timing, skip_s: float = 1.0) -> dict | None:
+    """Where in the episode the worst tick fell, and the p99 without the first `skip_s` (a writer
+    opening at the start of an episode shows up there, a steady-state cost everywhere)."""
+    if timing is None or not timing.period_errors_s:
+        return None
+    errors = np.abs(np.asarray(timing.period_errors_s)) * 1e3
+    worst = int(np.argmax(errors))
+    rest = errors[int(skip_s / timing.period_s):]
+    return {"worst_ms": float(errors[worst]), "worst_at_s": worst * timing.period_s,
+            "p99_after_first_s_ms": float(np.percentile(rest, 99)) if rest.size else None,
+            "ticks_over_2ms": int((errors > 2.0).sum()), "ticks_over_10ms": int((errors > 10.0).sum())}
+
+
+def camera_counters(rig) -> dict[str, dict]:
+    out = {}
+    for name, cam in rig.cameras.items():
+        stats = cam.stats()
+        out[name] = {"dropped": stats.dropped, "skipped_by_source": stats.skipped_by_source,
+                     "overwritten_unread": stats.overwritten_unread, "frames": stats.frames}
+    return out
+
+
+def camera_deltas(before: dict, after: dict) -> dict[str, dict]:
+    return {name: {k: after[name][k] - before[name][k] for k in after[name]} for name in after}
+
+
+def machine_info() -> dict:
+    model = "unknown"
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith(("model name", "hardware", "cpu model")):
+                model = line.split(":", 1)[1].strip()
+                break
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        usable = os.cpu_count() or 0
+    mem_mb = None
+    with contextlib.suppress(OSError, ValueError, IndexError):
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemTotal:"):
+                mem_mb = int(line.split()[1]) // 1024
+    versions = {}
+    for package in ("lerobot", "av", "torch"):
+        with contextlib.suppress(Exception):
+            from importlib.metadata import version
+
+            versions[package] = version(package)
+    return {
+        "nproc": usable,
+        "cpu_count": os.cpu_count(),
+        "cpu_model": model,
+        "mem_total_mb": mem_mb,
+        "python": f"{platform.python_implementation()} {platform.python_version()}",
+        "platform": platform.platform(),
+        "packages": versions,
+    }
+
+
+def _raise_interrupt(signum, frame):  # noqa: ARG001 - signal handler signature
+    raise KeyboardInterrupt
+
+
+def _log(message: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {message}", file=sys.stderr, flush=True)
+
+
+# ====================================================================================
+# Worker: one write path, every episode length, in this process
+# ====================================================================================
+
+
+def _wait(predicate, timeout: float, what: str, interval: float = 0.01):
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
+        time.sleep(interval)
+
+
+def _start_rig_session(config, *, with_writers: bool):
+    """A Session on the simulated rig, engaged (the follower tracks the moving leader)."""
+    from app.session import Session, State
+
+    session = Session(config)
+    if with_writers:
+        session.open()
+    else:
+        session.connect()  # the tick teleoperates; nothing of the session records
+    # The operator's own start/stop presses would toggle recording; the benchmark decides instead.
+    session.rig.leader.pop_right_presses = lambda: 0
+    session.start_loop()
+    session.command("engage")
+    _wait(lambda: session.state == State.TELEOP, 30, "the session to engage")
+    _log(f"rig connected and engaged (writers: {with_writers})")
+    return session
+
+
+def _episode_result(duration: float, timing: dict | None, cameras: dict, cpu_rec: dict, cpu_save: dict,
+                    rss: dict, **extra) -> dict:
+    timing = timing or {}
+    minutes = (timing.get("duration_s") or duration) / 60
+    result = {
+        "duration_s": duration,
+        "frames": timing.get("ticks"),
+        "achieved_hz": timing.get("achieved_hz"),
+        "period_error_ms": timing.get("period_error"),
+        "overruns": timing.get("overruns"),
+        "overruns_per_min": (timing["overruns"] / minutes) if timing.get("overruns") is not None and minutes else None,
+        "camera_skipped_frames": timing.get("camera_skipped_frames"),
+        "camera_repeated_frames": timing.get("camera_repeated_frames"),
+        "camera_stats": cameras,
+        "cpu_recording": cpu_rec,
+        "cpu_after_save": cpu_save,
+        "rss": rss,
+        "timing": timing,
+    }
+    result.update(extra)
+    return result
+
+
+class EpisodeAborted(RuntimeError):
+    """The session aborted the episode (a device went stale, the writer fell behind)."""
+
+
+class TooManyAborts(RuntimeError):
+    def __init__(self, aborts: list[str]):
+        super().__init__(f"{len(aborts)} attempts aborted: {aborts}")
+        self.aborts = aborts
+
+
+def _with_retries(args, mode: str, record) -> dict:
+    """An aborted episode is recorded again (up to --retries times); the aborts are reported with
+    the episode that succeeded, because an abort is itself a result (the rig starved of CPU)."""
+    aborts = []
+    while True:
+        try:
+            result = record()
+        except EpisodeAborted as exc:
+            aborts.append(str(exc))
+            _log(f"{mode}: episode aborted ({exc})")
+            if len(aborts) > args.retries:
+                raise TooManyAborts(aborts) from None
+            continue
+        result["aborted_attempts"] = aborts
+        return result
+
+
+def _aborted_result(duration: float, exc: TooManyAborts) -> dict:
+    """What is reported for an episode length every attempt of which was aborted."""
+    return {"duration_s": duration, "failed": str(exc), "aborted_attempts": exc.aborts}
+
+
+def run_isr_teleop(args, workdir: Path, results: list[dict]) -> None:
+    from app.session import State
+    from recording_helpers import sim_config
+
+    config = sim_config(workdir / "isr-teleop", operator_idle_s=args.operator_idle_s)
+    sampler = RssSampler()
+    sampler.start()
+    session = None
+    try:
+        session = _start_rig_session(config, with_writers=True)
+
+        def copy_failures() -> list[str]:
+            # The tick moves the copy worker's errors into the session's messages.
+            return [m for m in list(session.messages) if m.startswith("standardized copy failed")]
+
+        def record(duration: float) -> dict:
+            _wait(lambda: session.ready, args.copy_timeout, "the session to be ready")
+            before = camera_counters(session.rig)
+            cpu = CpuMeter()
+            t_start = time.monotonic()
+            count = len(session.episodes)
+            session.command("start")
+            _wait(lambda: len(session.episodes) > count and session.state == State.RECORDING, 10,
+                  "recording to start")
+            episode = session.episodes[-1]
+            # The session drops its EpisodeTiming at save; keep it for where the late ticks fell.
+            live_timing = session._timing
+            while time.monotonic() - t_start < duration:
+                if episode.state != "recording":
+                    raise EpisodeAborted(f"{episode.state} after {time.monotonic() - t_start:.1f} s: "
+                                         f"{episode.message}")
+                time.sleep(0.05)
+            cpu_rec = cpu.stop()
+            t_save = time.monotonic()
+            after = camera_counters(session.rig)
+            cpu = CpuMeter()
+            failed_before = len(copy_failures())
+            session.command("save")
+            _wait(lambda: episode.state not in ("recording", "saving"), args.copy_timeout, "the save")
+            t_ready = time.monotonic()
+            if episode.state == "aborted":  # a device went stale just before the save
+                raise EpisodeAborted(f"aborted at the save: {episode.message}")
+            if episode.state != "saved":
+                raise RuntimeError(f"episode not saved ({episode.state}): {episode.message}; "
+                                   f"session said: {list(session.messages)[-5:]}")
+
+            def copy_done():
+                for index, kept, total in list(session.copier.completed):
+                    if index == episode.episode_index:
+                        return (kept, total)
+                failed = copy_failures()
+                if len(failed) > failed_before:
+                    raise RuntimeError(failed[-1])
+                return None
+
+            kept, total = _wait(copy_done, args.copy_timeout, "the standardized copy")
+            t_copy = time.monotonic()
+            cpu_save = cpu.stop()
+            return _episode_result(
+                duration, episode.timing, camera_deltas(before, after), cpu_rec, cpu_save,
+                rss_summary(sampler, t_start, t_save, t_copy),
+                late_ticks=late_ticks(live_timing),
+                save_to_ready_s=episode.save_latency_s,
+                save_to_ready_observed_s=t_ready - t_save,
+                copy_done_s=t_copy - t_save,
+                isr_kept=kept, isr_total=total, episode_index=episode.episode_index,
+            )
+
+        if args.warmup_s > 0:
+            _log(f"isr-teleop: warm-up episode of {args.warmup_s:g} s")
+            _with_retries(args, "isr-teleop", lambda: record(args.warmup_s))
+        for duration in args.durations:
+            _log(f"isr-teleop: episode of {duration:g} s")
+            try:
+                results.append(_with_retries(args, "isr-teleop", lambda: record(duration)))
+            except TooManyAborts as exc:  # the longer episodes are still worth measuring
+                results.append(_aborted_result(duration, exc))
+                _log(f"isr-teleop: {duration:g} s not measured: {exc}")
+                continue
+            r = results[-1]
+            _log(f"isr-teleop: {duration:g} s done: p99 {r['period_error_ms']['p99_ms']:.2f} ms, "
+                 f"save-to-ready {r['save_to_ready_s']:.2f} s, copy {r['copy_done_s']:.1f} s")
+    finally:
+        if session is not None:
+            session.close(save_in_progress=False, wait_for_copies=False)
+        sampler.stop()
+
+
+class LeRobotLoop:
+    """lerobot-record's per-tick work on the rig: observation + action -> add_frame, at fps with
+    absolute deadlines (missed slots are skipped, as the session's tick does)."""
+
+    def __init__(self, session, dataset, task: str):
+        from isr.kinematics import PiperKinematics
+
+        self.session = session
+        self.dataset = dataset
+        self.task = task
+        self.kinematics = PiperKinematics()
+        self.realtime_offset_ns = time.time_ns() - time.monotonic_ns()
+
+    def record(self, duration: float, save_at: list[float]):
+        """Records for `duration` s, then saves; returns (timing summary, save_episode seconds)."""
+        from app.timing import EpisodeTiming
+
+        cfg = self.session.config
+        rig = self.session.rig
+        period = cfg.period_s
+        timing = EpisodeTiming(period)
+        t_end = time.monotonic() + duration
+        next_deadline = time.monotonic() + period
+        while True:
+            delay = next_deadline - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            now = time.monotonic()
+            if now >= t_end:
+                break
+            error = now - next_deadline
+            overran = error > period
+            if overran:
+                next_deadline += int(error // period) * period
+            next_deadline += period
+            leader = rig.leader.latest()
+            follower = rig.follower.state()
+            frame = {}
+            times = [self._ns(now), self._ns(follower.t_monotonic)]
+            for cam in cfg.cameras:
+                latest = rig.cameras[cam.name].latest()
+                frame[f"observation.images.{cam.name}"] = latest.image
+                times.append(self._ns(latest.t_monotonic))
+                timing.add_camera(cam.name, now - latest.t_monotonic, latest.index)
+            state = np.empty(7, dtype=np.float32)
+            state[:6] = follower.joints_rad
+            state[6] = follower.gripper_m
+            action = np.empty(7, dtype=np.float32)
+            action[:6] = self.session.last_command
+            action[6] = self.session.last_command_gripper
+            frame["observation.state"] = state
+            frame["action"] = action
+            frame["observation.ee_pos"] = self.kinematics.ee_positions(
+                np.asarray(follower.joints_rad, dtype=np.float64)[None, :])[0].astype(np.float32)
+            frame["capture_time_ns"] = np.asarray(times, dtype=np.int64)
+            frame["task"] = self.task
+            self.dataset.add_frame(frame)
+            leader_age = (now - leader.t_monotonic) if leader is not None else float("inf")
+            timing.add_tick(error, overran, leader_age, now - follower.t_monotonic, now)
+        save_at.append(time.monotonic())
+        start = time.perf_counter()
+        self.dataset.save_episode()  # what lerobot-record calls; the loop waits for it
+        return timing, time.perf_counter() - start
+
+    def _ns(self, monotonic_s: float) -> int:
+        return int(monotonic_s * 1e9) + self.realtime_offset_ns
+
+
+def run_lerobot(args, workdir: Path, results: list[dict]) -> None:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from app.features import ROBOT_TYPE
+    from recording_helpers import sim_config
+
+    config = sim_config(workdir / "lerobot-rig", operator_idle_s=args.operator_idle_s)
+    sampler = RssSampler()
+    sampler.start()
+    session = None
+    dataset = None
+    try:
+        session = _start_rig_session(config, with_writers=False)
+        features = {k: {**v, "shape": tuple(v["shape"])} for k, v in session.features.items()}
+        # lerobot-record's defaults: 4 image-writer threads per camera, no processes, PNG path,
+        # RGBEncoderConfig() = libsvtav1 (rgb_encoder=None), one episode per encoding batch.
+        dataset = LeRobotDataset.create(
+            "local/bench_lerobot_default", fps=config.fps, features=features,
+            root=workdir / "lerobot" / "dataset", robot_type=ROBOT_TYPE, use_videos=True,
+            image_writer_processes=0, image_writer_threads=4 * len(config.cameras),
+            streaming_encoding=False,
+        )
+        loop = LeRobotLoop(session, dataset, config.task)
+
+        def record(duration: float) -> dict:
+            box: dict = {}
+            save_at: list[float] = []
+            before = camera_counters(session.rig)
+
+            def run():
+                try:
+                    box["result"] = loop.record(duration, save_at)
+                except BaseException as exc:  # noqa: BLE001 - re-raised in the caller
+                    box["error"] = exc
+
+            cpu = CpuMeter()
+            t_start = time.monotonic()
+            # A thread of its own, like the session's tick, so this thread can meter it.
+            thread = threading.Thread(target=run, name="lerobot-record-loop", daemon=True)
+            thread.start()
+            _wait(lambda: save_at or not thread.is_alive(), duration + 60, "the recording loop", 0.005)
+            cpu_rec = cpu.stop()
+            after = camera_counters(session.rig)
+            cpu = CpuMeter()
+            t_save = save_at[0] if save_at else time.monotonic()
+            thread.join(args.copy_timeout)
+            if thread.is_alive():
+                raise TimeoutError("save_episode() did not return")
+            if "error" in box:
+                raise box["error"]
+            t_done = time.monotonic()
+            cpu_save = cpu.stop()
+            timing, save_s = box["result"]
+            return _episode_result(duration, timing.summary(), camera_deltas(before, after), cpu_rec, cpu_save,
+                                   rss_summary(sampler, t_start, t_save, t_done),
+                                   late_ticks=late_ticks(timing),
+                                   save_to_ready_s=save_s, save_to_ready_observed_s=t_done - t_save,
+                                   copy_done_s=None)
+
+        if args.warmup_s > 0:
+            _log(f"lerobot: warm-up episode of {args.warmup_s:g} s")
+            record(args.warmup_s)
+        for duration in args.durations:
+            _log(f"lerobot: episode of {duration:g} s")
+            results.append(record(duration))
+            r = results[-1]
+            _log(f"lerobot: {duration:g} s done: p99 {r['period_error_ms']['p99_ms']:.2f} ms, "
+                 f"save_episode {r['save_to_ready_s']:.1f} s")
+    finally:
+        if dataset is not None:
+            try:
+                dataset.finalize()  # lerobot's __del__ safety net hangs with image-writer threads
+            except Exception as exc:  # noqa: BLE001 - shutdown continues
+                _log(f"lerobot: finalize failed: {type(exc).__name__}: {exc}")
+        if session is not None:
+            session.close(save_in_progress=False, wait_for_copies=False)
+        sampler.stop()
+
+
+class _NoTorchcodecTraceback:
+    """torchcodec cannot load without system FFmpeg libs; lerobot logs a long traceback and falls
+    back to PyAV (which every writer here uses), so the traceback is noise in the progress log."""
+
+    def filter(self, record) -> bool:
+        return "torchcodec" not in record.getMessage()
+
+
+def worker_main(args) -> int:
+    import logging
+
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    os.environ.setdefault("HF_DATASETS_DISABLE_PROGRESS_BARS", "1")  # one bar per save_episode
+    os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its banner to stderr per encode; errors only
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("lerobot.utils.import_utils").addFilter(_NoTorchcodecTraceback())
+    from app.cli import quiet_ffmpeg
+
+    quiet_ffmpeg()  # libx264 prints per-stream statistics when each episode's encoder closes
+    signal.signal(signal.SIGTERM, _raise_interrupt)  # the parent's terminate shuts down cleanly
+    workdir = Path(args.workdir)
+    out = {"mode": args.worker, "episodes": [], "error": None}
+    try:
+        runner = run_isr_teleop if args.worker == "isr-teleop" else run_lerobot
+        runner(args, workdir, out["episodes"])  # episodes done so far are reported even after a failure
+    except KeyboardInterrupt:
+        out["error"] = "interrupted"
+    except Exception as exc:  # noqa: BLE001 - reported in the table, not a traceback
+        import traceback
+
+        traceback.print_exc()
+        out["error"] = f"{type(exc).__name__}: {exc}"
+    Path(args.worker_out).write_text(json.dumps(out, default=str))
+    return 0 if out["error"] is None else 1
+
+
+# ====================================================================================
+# Report
+# ====================================================================================
+
+
+def _fmt(value, digits: int = 1, unit: str = "") -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "—"
+    if isinstance(value, int):
+        return f"{value}{unit}"
+    return f"{value:.{digits}f}{unit}"
+
+
+def _mark(ok: bool | None) -> str:
+    return "" if ok is None else (" ✓" if ok else " ✗")
+
+
+def _sum(d: dict | None) -> int | None:
+    return None if d is None else int(sum(d.values()))
+
+
+def _per_camera(d: dict | None) -> str:
+    if d is None:
+        return "—"
+    return f"{sum(d.values())} (" + ", ".join(f"{k} {v}" for k, v in d.items()) + ")"
+
+
+def rss_flat(episodes: list[dict]) -> tuple[bool | None, str]:
+    """Flat: each episode ends within FLAT_RSS_MB of its 10 s value, and the longest episode's
+    peak is within FLAT_RSS_MB of the shortest one's."""
+    rows = [e for e in episodes if not e.get("failed") and e["rss"].get("end_mb") is not None]
+    if not rows:
+        return None, "no samples"
+    growth = [e["rss"]["end_mb"] - e["rss"]["at_ref_mb"] for e in rows]
+    spread = rows[-1]["rss"]["peak_mb"] - rows[0]["rss"]["peak_mb"]
+    ok = max(growth) < FLAT_RSS_MB and spread < FLAT_RSS_MB
+    return ok, f"growth within an episode ≤ {max(growth):+.0f} MB, peak {rows[-1]['duration_s']:g} s vs " \
+               f"{rows[0]['duration_s']:g} s {spread:+.0f} MB"
+
+
+def table(durations: list[float], runs: dict[str, dict]) -> str:
+    columns = []  # (mode, episode dict or None)
+    for d in durations:
+        for mode in MODES:
+            run = runs.get(mode)
+            if run is None:
+                continue
+            episode = next((e for e in run["episodes"] if e["duration_s"] == d), None)
+            columns.append((mode, d, episode))
+    header = "| metric | target | " + " | ".join(f"{MODE_TITLES[m]} {d:g} s" for m, d, _ in columns) + " |"
+    lines = [header, "|" + "---|" * (2 + len(columns))]
+
+    def row(label: str, target: str, cell):
+        cells = []
+        for mode, _d, e in columns:
+            cells.append("—" if e is None or e.get("failed") else cell(mode, e))
+        lines.append(f"| {label} | {target} | " + " | ".join(cells) + " |")
+
+    def pe(key):
+        return lambda m, e: _fmt((e["period_error_ms"] or {}).get(key), 2)
+
+    def aborts(m, e):
+        attempts = e.get("aborted_attempts") or []
+        text = f"{len(attempts)}: " + "; ".join(attempts) if attempts else "0"
+        return ("**every attempt aborted**, " + text) if e.get("failed") else text
+
+    lines.append("| aborted attempts (recorded again) | 0 | " + " | ".join(
+        "—" if e is None else aborts(m, e) for m, _d, e in columns) + " |")
+    row("frames recorded", "30 Hz × length", lambda m, e: f"{_fmt(e['frames'])} ({_fmt(e['achieved_hz'], 2)} Hz)")
+    row("loop period error p50 (ms)", "", pe("p50_ms"))
+    row("loop period error p99 (ms)", f"< {TARGET_P99_MS:g}", lambda m, e: _fmt(
+        (e["period_error_ms"] or {}).get("p99_ms"), 2)
+        + _mark((e["period_error_ms"] or {}).get("p99_ms", 1e9) < TARGET_P99_MS))
+    row("loop period error max (ms)", "", pe("max_ms"))
+    def late(m, e):
+        lt = e.get("late_ticks")
+        if not lt:
+            return "—"
+        return (f"{_fmt(lt['p99_after_first_s_ms'], 2)}; worst at {lt['worst_at_s']:.1f} s; "
+                f">2 ms: {lt['ticks_over_2ms']}, >10 ms: {lt['ticks_over_10ms']}")
+
+    row("p99 without the first second (ms); worst tick at; late ticks", "", late)
+    row("overruns per minute", "", lambda m, e: f"{_fmt(e['overruns_per_min'], 1)} ({_fmt(e['overruns'])})")
+
+    row("camera frames skipped (timing)", "0", lambda m, e: _per_camera(e["camera_skipped_frames"])
+        + _mark(_sum(e["camera_skipped_frames"]) == 0))
+    row("camera frames repeated (timing)", "0", lambda m, e: _per_camera(e["camera_repeated_frames"])
+        + _mark(_sum(e["camera_repeated_frames"]) == 0))
+    def stats_dropped(m, e):
+        cams = e["camera_stats"].values()
+        total = sum(c["dropped"] for c in cams)
+        return (f"{total} (source skipped {sum(c['skipped_by_source'] for c in cams)}, overwritten unread "
+                f"{sum(c['overwritten_unread'] for c in cams)})" + _mark(total == 0))
+
+    row("camera stats dropped, both cameras", "0", stats_dropped)
+    row("save-to-ready (s)", f"< {TARGET_SAVE_TO_READY_S:g}", lambda m, e: _fmt(e["save_to_ready_s"], 2)
+        + _mark(e["save_to_ready_s"] is not None and e["save_to_ready_s"] < TARGET_SAVE_TO_READY_S))
+    row("save pressed → standardized copy done (s)", "", lambda m, e: _fmt(e["copy_done_s"], 1)
+        if m == "isr-teleop" else "n/a (no copy)")
+    row("ISR frames kept / recorded", "", lambda m, e: f"{e['isr_kept']} / {e['isr_total']}"
+        if e.get("isr_kept") is not None else "—")
+
+    def cpu(window):
+        def cell(m, e):
+            c = e[window]
+            return f"{_fmt(c['cores'], 2)} ({_fmt(c['self_cores'], 2)} + {_fmt(c['children_cores'], 2)} children)"
+        return cell
+
+    row("CPU while recording (cores: process + children)", "", cpu("cpu_recording"))
+    row("CPU save → ready / copy done (cores)", "", cpu("cpu_after_save"))
+    row("wall time save → ready / copy done (s)", "", lambda m, e: _fmt(e["cpu_after_save"]["wall_s"], 1))
+    row("other processes' CPU while recording (cores)", "", lambda m, e: _fmt(
+        e["cpu_recording"]["other_processes_cores"], 2))
+    row("peak RSS while recording (MB)", "", lambda m, e: _fmt(e["rss"]["peak_mb"], 0))
+    row("RSS at 10 s → end of episode (MB)", "flat", lambda m, e: (
+        f"{_fmt(e['rss']['at_ref_mb'], 0)} → {_fmt(e['rss']['end_mb'], 0)}"
+        + ("" if e["rss"]["ref_s"] is None or e["rss"]["ref_s"] >= RSS_REFERENCE_S
+           else f" (at {e['rss']['ref_s']:.1f} s)")))
+    row("peak RSS + children's private memory, recording + save (MB)", "", lambda m, e: _fmt(
+        e["rss"]["peak_with_children_mb"], 0))
+    flat_cells = []
+    for mode in MODES:
+        if mode in runs and runs[mode]["episodes"]:
+            ok, why = rss_flat(runs[mode]["episodes"])
+            verdict = "unknown" if ok is None else ("flat" if ok else "NOT flat")
+            flat_cells.append(f"{MODE_TITLES[mode]}: {verdict}{_mark(ok)} ({why})")
+    return "\n".join(lines) + "\n\nRSS flat in episode length (target): " + "; ".join(flat_cells)
+
+
+def report(args, machine: dict, load_start, load_end, runs: dict, command: str) -> str:
+    out = ["# Recording benchmark: isr-teleop vs LeRobot's default write path", ""]
+    out.append(f"Command: `{command}`")
+    out.append("")
+    pk = ", ".join(f"{k} {v}" for k, v in machine["packages"].items())
+    out.append(f"Machine: nproc {machine['nproc']}, {machine['cpu_model']}, {machine['mem_total_mb']} MB RAM, "
+               f"{machine['python']}, {machine['platform']}; {pk}")
+    out.append(f"Load average (1/5/15 min): at start {' / '.join(f'{v:.2f}' for v in load_start)}, "
+               f"at end {' / '.join(f'{v:.2f}' for v in load_end)} (the end figure includes this benchmark)")
+    others = [e["cpu_recording"]["other_processes_cores"] for r in runs.values() for e in r["episodes"]
+              if not e.get("failed") and e["cpu_recording"]["other_processes_cores"] is not None]
+    competing = load_start[0] > OTHER_LOAD_CORES or (others and max(others) > OTHER_LOAD_CORES)
+    if competing:
+        out.append("")
+        out.append(f"**Note: other processes competed for the CPU** (load average {load_start[0]:.2f} before the "
+                   f"benchmark started; other processes used up to {max(others or [0]):.2f} cores while recording, "
+                   "see the row below). On a "
+                   f"{machine['nproc']}-core machine this inflates period errors, save times and copy times; "
+                   "re-run on an idle machine for clean figures.")
+    out.append("")
+    out.append(f"Rig: simulated (config/sim.toml), 2 cameras 640×480 at 30 Hz, "
+               f"operator moving (idle {args.operator_idle_s:g} s between its demonstrations, its button presses "
+               f"ignored); {args.warmup_s:g} s warm-up episode per write path not reported. isr-teleop: h264 "
+               "streaming encode in the writer thread, ISR copy in a nice-10 child process; LeRobot default: "
+               "PNG per frame (8 image-writer threads), libsvtav1 encode in save_episode().")
+    if args.parallel:
+        out.append("")
+        out.append("**--parallel: the write paths ran at the same time and competed for the CPU; "
+                   "these figures only show that the benchmark runs.**")
+    out.append("")
+    out.append(table(args.durations, runs))
+    for mode, run in runs.items():
+        if run.get("error"):
+            out.append("")
+            out.append(f"**{MODE_TITLES[mode]} failed:** {run['error']}")
+    return "\n".join(out)
+
+
+# ====================================================================================
+# Main
+# ====================================================================================
+
+
+def _durations(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated seconds, got {text!r}") from None
+    if not values or any(v <= 0 for v in values):
+        raise argparse.ArgumentTypeError("durations must be positive")
+    return values
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--durations", type=_durations, default=_durations("30,120,300"),
+                   help="episode lengths in seconds, comma-separated (default 30,120,300)")
+    p.add_argument("--quick", action="store_true", help="episodes of 5 and 10 s (overrides --durations)")
+    p.add_argument("--modes", default=",".join(MODES),
+                   help=f"write paths to run, comma-separated (default {','.join(MODES)})")
+    p.add_argument("--warmup-s", type=float, default=3.0,
+                   help="unreported warm-up episode per write path (0 = none; default 3)")
+    p.add_argument("--operator-idle-s", type=float, default=1.0,
+                   help="synthetic operator's rest between demonstrations (default 1; large = arm at rest)")
+    p.add_argument("--retries", type=int, default=3,
+                   help="times an episode the session aborted is recorded again (default 3)")
+    p.add_argument("--copy-timeout", type=float, default=900.0,
+                   help="seconds to wait for a save or a standardized copy (default 900)")
+    p.add_argument("--parallel", action="store_true",
+                   help="run the write paths at the same time (quicker, but they compete for the CPU, so "
+                        "the figures are not comparable; for checking that the benchmark runs)")
+    p.add_argument("--workdir", type=Path, default=None,
+                   help="where the datasets go (default: a temporary directory, removed afterwards)")
+    p.add_argument("--keep", action="store_true", help="keep the datasets written")
+    p.add_argument("--json", type=Path, default=None, help="also write the results as JSON here")
+    p.add_argument("--worker", choices=MODES, help=argparse.SUPPRESS)
+    p.add_argument("--worker-out", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.quick:
+        args.durations = [5.0, 10.0]
+    args.modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    bad = [m for m in args.modes if m not in MODES]
+    if bad:
+        p.error(f"unknown mode(s) {bad}; choose from {MODES}")
+    return args
+
+
+def _worker_command(args, mode: str, workdir: Path) -> list[str]:
+    return [sys.executable, str(Path(__file__).resolve()), "--worker", mode,
+           "--workdir", str(workdir), "--durations", ",".join(f"{d:g}" for d in args.durations),
+           "--warmup-s", str(args.warmup_s), "--operator-idle-s", str(args.operator_idle_s),
+           "--copy-timeout", str(args.copy_timeout), "--retries", str(args.retries)]
+
+
+def run_workers(args, workdir: Path) -> tuple[dict[str, dict], bool]:
+    """One worker process per write path, one after the other unless --parallel.
+    Returns the results and whether the run was interrupted."""
+    procs: dict[str, subprocess.Popen] = {}
+    interrupted = False
+    try:
+        for mode in args.modes:
+            (workdir / mode).mkdir(parents=True, exist_ok=True)
+            _log(f"{mode}: starting worker (episodes {', '.join(f'{d:g}' for d in args.durations)} s)")
+            procs[mode] = subprocess.Popen(
+                [*_worker_command(args, mode, workdir / mode), "--worker-out", str(workdir / mode / "result.json")],
+                cwd=REPO)
+            if not args.parallel:
+                procs[mode].wait()
+        for proc in procs.values():
+            proc.wait()
+    except KeyboardInterrupt:
+        interrupted = True
+        _log("interrupted: workers shut down")
+    finally:
+        for proc in procs.values():
+            if proc.poll() is None:  # interrupted: each worker shuts its rig and writers down
+                proc.terminate()
+        for proc in procs.values():
+            try:
+                proc.wait(60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+    runs = {}
+    for mode, proc in procs.items():
+        try:
+            runs[mode] = json.loads((workdir / mode / "result.json").read_text())
+        except (OSError, ValueError):
+            runs[mode] = {"mode": mode, "episodes": [],
+                          "error": f"worker exited with code {proc.returncode} and no results"}
+    return runs, interrupted
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.worker:
+        return worker_main(args)
+    command = shlex.join(getattr(sys, "orig_argv", [sys.executable, *sys.argv]))
+    machine = machine_info()
+    load_start = os.getloadavg()
+    created = args.workdir is None
+    workdir = Path(tempfile.mkdtemp(prefix="bench_record_")) if created else args.workdir
+    workdir.mkdir(parents=True, exist_ok=True)
+    previous_term = signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        runs, interrupted = run_workers(args, workdir)
+    finally:
+        signal.signal(signal.SIGTERM, previous_term)
+        if created and not args.keep:
+            import shutil
+
+            shutil.rmtree(workdir, ignore_errors=True)
+        elif args.keep or not created:
+            _log(f"datasets kept in {workdir}")
+    load_end = os.getloadavg()
+    print(report(args, machine, load_start, load_end, runs, command))
+    if args.json is not None:
+        args.json.write_text(json.dumps({
+            "command": command, "machine": machine, "loadavg_start": load_start, "loadavg_end": load_end,
+            "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+            "targets": {"period_error_p99_ms": TARGET_P99_MS, "dropped_frames": 0,
+                        "save_to_ready_s": TARGET_SAVE_TO_READY_S, "rss_flat_mb": FLAT_RSS_MB},
+            "results": runs,
+        }, indent=2, default=str))
+    if interrupted:
+        return 130
+    return 1 if any(r.get("error") for r in runs.values()) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
