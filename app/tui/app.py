@@ -61,20 +61,27 @@ def preview_loader_for(config) -> PreviewLoader:
 
 
 # ------------------------------------------------------------------ dialogs
-class TaskDialog(ModalScreen[str | None]):
+class Dialog(ModalScreen):
+    """A modal dialog. Textual stops the binding chain at a modal screen, so the e-stop key is bound
+    here again (ctrl+x needs nothing: it is a priority binding of the App)."""
+
+    BINDINGS = [Binding("x", "app.estop", "E-STOP")]
+
+
+class TaskDialog(Dialog):
     """Edits the task description given to the next episode."""
 
     BINDINGS = [Binding("escape", "cancel", "Cancel")]
 
     def __init__(self, task: str, recording: bool):
         super().__init__()
-        self.task = task
+        self.initial_task = task
         self.recording = recording
 
     def compose(self) -> ComposeResult:
         with Vertical(id="dialog", classes="dialog"):
             yield Label("Task description (stored with each episode)", classes="dialog-title")
-            yield Input(value=self.task, id="task-input")
+            yield Input(value=self.initial_task, id="task-input")
             note = "Enter saves, Esc cancels. ctrl+x = emergency stop while typing."
             if self.recording:
                 note = "Applies from the next episode. " + note
@@ -92,7 +99,7 @@ class TaskDialog(ModalScreen[str | None]):
         self.dismiss(None)
 
 
-class QuitDialog(ModalScreen[str | None]):
+class QuitDialog(Dialog):
     """Asks before quitting while an episode is being recorded or a standardized copy is due.
 
     Returns "save" / "discard" (the episode in progress), "wait" (for the copies) or None (stay).
@@ -148,14 +155,14 @@ class StartupErrorScreen(Screen):
 
     def __init__(self, message: str, hint: str):
         super().__init__()
-        self.message = message
+        self.error_message = message
         self.hint = hint
 
     def compose(self) -> ComposeResult:
         yield Header(show_clock=False)
         with Vertical(id="startup-error"):
             yield Label("The recording session could not start", classes="dialog-title")
-            yield Static(self.message, id="startup-message")
+            yield Static(self.error_message, id="startup-message")
             yield Static(self.hint, classes="dialog-note")
         yield Footer()
 
@@ -313,37 +320,37 @@ class MainScreen(Screen):
         self.query_one(IsrPreviewPanel).show_message(f"preview of episode {episode_index} failed: {message}")
 
     # -------------------------------------------------------------- keys
-    def _state(self) -> str:
+    def _session_state(self) -> str:
         return self.last_snapshot.state if self.last_snapshot is not None else self.app.phase
 
-    def _running(self) -> bool:
+    def _session_running(self) -> bool:
         if self.app.phase != "running":
             self.notify(f"the session is not running ({self.app.phase})", severity="warning")
             return False
         return True
 
     def action_toggle_recording(self) -> None:
-        if self._running():
+        if self._session_running():
             self.session.command("toggle")
 
     def action_save(self) -> None:
-        if self._running():
+        if self._session_running():
             self.session.command("save")
 
     def action_rerecord(self) -> None:
         """LeRobot's ←: drop the episode being recorded and record it again."""
-        if not self._running():
+        if not self._session_running():
             return
-        if self._state() != "recording":
+        if self._session_state() != "recording":
             self.notify("not recording: nothing to discard (space starts an episode)", severity="warning")
             return
         self.session.command("discard")
         self.session.command("start")
 
     def action_engage(self) -> None:
-        if not self._running():
+        if not self._session_running():
             return
-        state = self._state()
+        state = self._session_state()
         if state == "idle":
             self.session.command("engage")
         elif state == "estop":
@@ -352,11 +359,11 @@ class MainScreen(Screen):
             self.session.command("disengage")
 
     def action_reset(self) -> None:
-        if self._running():
+        if self._session_running():
             self.session.command("reset")
 
     def action_edit_task(self) -> None:
-        if not self._running():
+        if not self._session_running():
             return
 
         def apply(task: str | None) -> None:
@@ -367,10 +374,10 @@ class MainScreen(Screen):
             except ValueError as exc:
                 self.notify(str(exc), severity="error")
 
-        self.app.push_screen(TaskDialog(self.session.config.task, self._state() == "recording"), apply)
+        self.app.push_screen(TaskDialog(self.session.config.task, self._session_state() == "recording"), apply)
 
     def action_reconnect_cameras(self) -> None:
-        if self._running():
+        if self._session_running():
             self.app.reconnect_cameras()
 
     def action_screenshot(self) -> None:
@@ -409,6 +416,7 @@ class TeleopApp(App[int]):
         self._start_failed = False
         self._close_failed = False
         self.main_screen = MainScreen()
+        _start_resource_tracker()
 
     def on_mount(self) -> None:
         self.push_screen(self.main_screen)
@@ -474,7 +482,8 @@ class TeleopApp(App[int]):
             self.call_from_thread(screen.failed, f"{type(exc).__name__}: {exc}")
             self.call_from_thread(self._allow_leaving)
             return
-        self.call_from_thread(self.exit, 1 if self._start_failed else 0)
+        code = 1 if self._start_failed else 0
+        self.call_from_thread(self.exit, code, code)
 
     def _allow_leaving(self) -> None:
         self._close_failed = True
@@ -522,7 +531,7 @@ class TeleopApp(App[int]):
     def action_quit_now(self) -> None:
         """From the start-up error screen, or after closing failed."""
         if self._close_failed:
-            self.exit(1)
+            self.exit(1, 1)
         else:
             self.begin_shutdown(save_in_progress=False)
 
@@ -536,6 +545,18 @@ class TeleopApp(App[int]):
             return None
         self.notify(f"screenshot saved to {path}")
         return path
+
+
+def _start_resource_tracker() -> None:
+    """multiprocessing's resource tracker (used by the standardized-copy worker's queues) is spawned
+    with the process's stderr descriptor; while Textual runs, sys.stderr is a capture object without
+    one and the spawn fails. Started now, it is reused later."""
+    from multiprocessing import resource_tracker
+
+    try:
+        resource_tracker.ensure_running()
+    except Exception:  # noqa: BLE001 - the session reports it if it really cannot start its worker
+        log.exception("starting multiprocessing's resource tracker")
 
 
 # ------------------------------------------------------------------ running it from the command line
@@ -583,6 +604,7 @@ def run_tui(config) -> int:
         print(f"error: cannot create the recording session: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
     with terminal_kept_for_textual(log_path):
-        code = TeleopApp(session).run()
+        app = TeleopApp(session)
+        app.run()
     print(f"log: {log_path}")
-    return 0 if code is None else int(code)
+    return app.return_code or 0
