@@ -498,10 +498,6 @@ def _next_file(chunk_index: int, file_index: int, chunks_size: int) -> tuple[int
     return chunk_index, file_index + 1
 
 
-def _read_full_rows(path: Path) -> pa.Table:
-    return pq.read_table(path)
-
-
 def _stats_from_row(row: dict) -> dict[str, dict[str, np.ndarray]]:
     stats: dict[str, dict[str, np.ndarray]] = {}
     for column, value in row.items():
@@ -591,7 +587,7 @@ def append_staged_episode(dst: Path, staged: Path, episode_index: int, *, src: P
     if problems:
         raise DatasetMismatchError(f"staging episode {episode_index} does not match {dst}: " + "; ".join(problems))
     staged_meta_path = committed_episodes(staged)[0]["_meta_file"]
-    staged_meta = _read_full_rows(staged_meta_path)
+    staged_meta = pq.read_table(staged_meta_path)  # with the stats columns
     row = staged_meta.to_pylist()[0]
     chunks = int(info["chunks_size"])
     frame_offset = int(info["total_frames"])
@@ -774,15 +770,17 @@ def resample_dataset(
             if progress is not None:
                 progress(episode)
 
-        if result.workers == 1 or len(pending) <= 1:
-            writer_kwargs = {"crf": crf}
-            for k in pending:
-                committed(standardize_episode(src, dst, k, selector, vcodec=vcodec, writer_kwargs=writer_kwargs))
-        else:
-            _run_parallel(src, dst, staging, pending, selector, result.workers, vcodec,
-                          {"crf": crf, "encoder_threads": 1}, settings, committed)
-        _compact_appended_metadata(dst, len(result.written))
-        shutil.rmtree(staging, ignore_errors=True)
+        try:
+            if result.workers == 1 or len(pending) <= 1:
+                writer_kwargs = {"crf": crf}
+                for k in pending:
+                    committed(standardize_episode(src, dst, k, selector, vcodec=vcodec, writer_kwargs=writer_kwargs))
+            else:
+                _run_parallel(src, dst, staging, pending, selector, result.workers, vcodec,
+                              {"crf": crf, "encoder_threads": 1}, settings, committed)
+        finally:
+            _compact_appended_metadata(dst, len(result.written))
+            shutil.rmtree(staging, ignore_errors=True)
     result.seconds = time.perf_counter() - start
     return result
 

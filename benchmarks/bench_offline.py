@@ -105,6 +105,7 @@ def main() -> int:
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "isr-bench-offline")
     parser.add_argument("--workers", type=int, default=None, help="'all workers' count (default: usable CPUs)")
+    parser.add_argument("--repeats", type=int, default=2, help="runs per worker count; the fastest is shown")
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = parser.parse_args()
 
@@ -122,21 +123,31 @@ def main() -> int:
     frames = sum(int(r["length"]) for r in rows)
     all_workers = args.workers or default_worker_count()
 
+    # Runs alternate (1, N, 1, N, ...) so load from other processes on a shared machine hits both
+    # alike; the fastest run of each is reported (the least disturbed one).
+    runs: dict[int, list[float]] = {}
+    commands = {}
+    for _ in range(args.repeats):
+        for workers in sorted({1, all_workers}):
+            seconds, commands[workers] = run_resample(src, args.cache / f"dst-{workers}", workers)
+            runs.setdefault(workers, []).append(seconds)
     results = []
-    for workers in sorted({1, all_workers}):
-        seconds, command = run_resample(src, args.cache / f"dst-{workers}", workers)
-        results.append({"workers": workers, "seconds": seconds, "episodes_per_s": len(rows) / seconds,
-                        "frames_per_s": frames / seconds, "command": command})
+    for workers, times in runs.items():
+        seconds = min(times)
+        results.append({"workers": workers, "seconds": seconds, "all_seconds": times,
+                        "episodes_per_s": len(rows) / seconds, "frames_per_s": frames / seconds,
+                        "command": commands[workers]})
 
     print(f"Source: {len(rows)} episodes, {frames} frames, 2 cameras 640x480 h264 at {FPS} fps "
           f"({src}; built/checked in {build_s:.1f} s). Machine: nproc {os.cpu_count()}, "
-          f"usable CPUs {len(os.sched_getaffinity(0))}, load average {os.getloadavg()[0]:.2f}.\n")
-    print("| workers | wall time (s) | episodes/s | source frames/s | speed-up |")
-    print("|---:|---:|---:|---:|---:|")
+          f"usable CPUs {len(os.sched_getaffinity(0))}, load average at the end {os.getloadavg()[0]:.2f}.\n")
+    print("| workers | wall time (s), best of runs | all runs (s) | episodes/s | source frames/s | speed-up |")
+    print("|---:|---:|---|---:|---:|---:|")
     base = results[0]["seconds"]
     for r in results:
-        print(f"| {r['workers']} | {r['seconds']:.1f} | {r['episodes_per_s']:.2f} | {r['frames_per_s']:.0f} | "
-              f"{base / r['seconds']:.2f}x |")
+        runs_text = ", ".join(f"{t:.1f}" for t in r["all_seconds"])
+        print(f"| {r['workers']} | {r['seconds']:.1f} | {runs_text} | {r['episodes_per_s']:.2f} | "
+              f"{r['frames_per_s']:.0f} | {base / r['seconds']:.2f}x |")
     print(f"\nCommand: `{results[-1]['command']}` (wall time includes process start-up and imports)")
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
