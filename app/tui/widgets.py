@@ -99,13 +99,13 @@ class SessionFigures(Static):
         text.append(v.task or "—")
         text.append("\nloop   ", style="dim")
         text.append(f"{v.loop_hz:.1f} Hz", style="bold")
-        text.append(" · p99 error ", style="dim")
+        text.append(" · p99 period error ", style="dim")
         text.append(f"{v.period_error_p99_ms:.1f} ms")
-        text.append(" · overruns ", style="dim")
+        text.append("\n       overruns ", style="dim")
         text.append(str(v.overruns), style="bold red" if v.overruns else "")
-        text.append("\nsaved  ", style="dim")
+        text.append(" · saved ", style="dim")
         text.append(str(v.saved_episodes), style="bold")
-        text.append(" · ISR copies pending ", style="dim")
+        text.append(" · ISR copies due ", style="dim")
         text.append(str(v.isr_pending), style="bold yellow" if v.isr_pending else "")
         return text
 
@@ -137,7 +137,7 @@ class RigStatus(Static):
         table.add_column("status", no_wrap=True)
         table.add_column("rate", justify="right", no_wrap=True)
         table.add_column("age", justify="right", no_wrap=True)
-        table.add_column("errors", ratio=1, overflow="fold")
+        table.add_column("errors", ratio=1, overflow="ellipsis", no_wrap=True)
         table.add_column("serial / firmware", no_wrap=True)
         for row in self.rows:
             style = HEALTH_STYLES.get(row.health, "")
@@ -269,7 +269,7 @@ class CopyProgress(Horizontal):
 
     def show(self, episode_index: int | None, done: int, total: int, pending: int) -> None:
         name = "episode" if episode_index is None else f"episode {episode_index}"
-        label = f"writing the standardized copy of {name}: {done}/{total} frames"
+        label = f"ISR copy of {name}: {done}/{total} frames"
         if pending > 1:
             label += f" ({pending} pending)"
         self.query_one("#copy-label", Static).update(label)
@@ -369,7 +369,7 @@ class MessageLog(Static):
 class AlertBar(Static):
     """What is wrong right now and what to do about it; hidden while all is well."""
 
-    alerts: reactive[tuple[str, ...]] = reactive(tuple)
+    alerts: reactive[tuple[str, ...]] = reactive(tuple, layout=True)  # its height follows the alerts
 
     def watch_alerts(self, alerts: tuple[str, ...]) -> None:
         self.display = bool(alerts)
