@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -86,18 +87,22 @@ def build_synthetic_source(root: Path, episodes: int, *, width: int = 640, heigh
     return root
 
 
-def run_resample(src: Path, dst: Path, workers: int) -> tuple[float, str]:
+def run_resample(src: Path, dst: Path, workers: int) -> tuple[float, float, str]:
+    """Wall seconds, CPU seconds (user + system of the run and its workers) and the command."""
     if dst.exists():
         shutil.rmtree(dst)
     env = dict(os.environ, HF_HUB_OFFLINE="1")
     command = [sys.executable, "-m", "app.cli", "resample", str(src), str(dst), "--workers", str(workers),
                "--no-progress"]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     proc = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True)
     seconds = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     if proc.returncode != 0:
         raise SystemExit(f"resample failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
-    return seconds, " ".join(["isr-teleop", *command[3:]])
+    return seconds, cpu, " ".join(["isr-teleop", *command[3:]])
 
 
 def main() -> int:
@@ -119,34 +124,38 @@ def main() -> int:
     start = time.perf_counter()
     build_synthetic_source(src, args.episodes)
     build_s = time.perf_counter() - start
+    load_before = os.getloadavg()[0]
     rows = committed_episodes(src)
     frames = sum(int(r["length"]) for r in rows)
     all_workers = args.workers or default_worker_count()
 
     # Runs alternate (1, N, 1, N, ...) so load from other processes on a shared machine hits both
     # alike; the fastest run of each is reported (the least disturbed one).
-    runs: dict[int, list[float]] = {}
+    runs: dict[int, list[tuple[float, float]]] = {}
     commands = {}
     for _ in range(args.repeats):
         for workers in sorted({1, all_workers}):
-            seconds, commands[workers] = run_resample(src, args.cache / f"dst-{workers}", workers)
-            runs.setdefault(workers, []).append(seconds)
+            seconds, cpu, commands[workers] = run_resample(src, args.cache / f"dst-{workers}", workers)
+            runs.setdefault(workers, []).append((seconds, cpu))
     results = []
-    for workers, times in runs.items():
-        seconds = min(times)
-        results.append({"workers": workers, "seconds": seconds, "all_seconds": times,
+    for workers, measured in runs.items():
+        seconds, cpu = min(measured)
+        times = [t for t, _ in measured]
+        results.append({"workers": workers, "seconds": seconds, "cpu_seconds": cpu, "all_seconds": times,
                         "episodes_per_s": len(rows) / seconds, "frames_per_s": frames / seconds,
                         "command": commands[workers]})
 
     print(f"Source: {len(rows)} episodes, {frames} frames, 2 cameras 640x480 h264 at {FPS} fps "
           f"({src}; built/checked in {build_s:.1f} s). Machine: nproc {os.cpu_count()}, "
-          f"usable CPUs {len(os.sched_getaffinity(0))}, load average at the end {os.getloadavg()[0]:.2f}.\n")
-    print("| workers | wall time (s), best of runs | all runs (s) | episodes/s | source frames/s | speed-up |")
-    print("|---:|---:|---|---:|---:|---:|")
+          f"usable CPUs {len(os.sched_getaffinity(0))}, load average {load_before:.2f} before and "
+          f"{os.getloadavg()[0]:.2f} after the runs.\n")
+    print("| workers | wall time (s), best run | all runs (s) | CPU time of best run (s) | episodes/s | "
+          "source frames/s | speed-up |")
+    print("|---:|---:|---|---:|---:|---:|---:|")
     base = results[0]["seconds"]
     for r in results:
         runs_text = ", ".join(f"{t:.1f}" for t in r["all_seconds"])
-        print(f"| {r['workers']} | {r['seconds']:.1f} | {runs_text} | {r['episodes_per_s']:.2f} | "
+        print(f"| {r['workers']} | {r['seconds']:.1f} | {runs_text} | {r['cpu_seconds']:.1f} | {r['episodes_per_s']:.2f} | "
               f"{r['frames_per_s']:.0f} | {base / r['seconds']:.2f}x |")
     print(f"\nCommand: `{results[-1]['command']}` (wall time includes process start-up and imports)")
     if args.json:
