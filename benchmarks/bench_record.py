@@ -751,6 +751,13 @@ def table(durations: list[float], runs: dict[str, dict]) -> str:
                 f">2 ms: {lt['ticks_over_2ms']}, >10 ms: {lt['ticks_over_10ms']}")
 
     row("p99 without the first second (ms); worst tick at; late ticks", "", late)
+    def follower_age(m, e):
+        age = (e.get("timing") or {}).get("follower_age") or {}
+        return f"{_fmt(age.get('p99_ms'), 1)} / {_fmt(age.get('max_ms'), 1)}"
+
+    # The session aborts an episode when the follower's feedback is older than its timeout; the
+    # LeRobot loop records on, so this row shows what the same starvation did there.
+    row("follower feedback age at the tick p99 / max (ms)", "< 100 (session aborts beyond)", follower_age)
     row("overruns per minute", "", lambda m, e: f"{_fmt(e['overruns_per_min'], 1)} ({_fmt(e['overruns'])})")
 
     row("camera frames skipped (timing)", "0", lambda m, e: _per_camera(e["camera_skipped_frames"])
@@ -788,7 +795,7 @@ def table(durations: list[float], runs: dict[str, dict]) -> str:
         + ("" if e["rss"]["ref_s"] is None or e["rss"]["ref_s"] >= RSS_REFERENCE_S
            else f" (at {e['rss']['ref_s']:.1f} s)")))
     row("peak RSS + children's private memory, recording + save (MB)", "", lambda m, e: _fmt(
-        e["rss"]["peak_with_children_mb"], 0))
+        e["rss"].get("peak_with_children_mb"), 0))
     flat_cells = []
     for mode in MODES:
         if mode in runs and runs[mode]["episodes"]:
@@ -874,6 +881,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="where the datasets go (default: a temporary directory, removed afterwards)")
     p.add_argument("--keep", action="store_true", help="keep the datasets written")
     p.add_argument("--json", type=Path, default=None, help="also write the results as JSON here")
+    p.add_argument("--from-json", type=Path, default=None,
+                   help="print the report of a run saved with --json, without running anything")
     p.add_argument("--worker", choices=MODES, help=argparse.SUPPRESS)
     p.add_argument("--worker-out", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -936,6 +945,12 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     if args.worker:
         return worker_main(args)
+    if args.from_json is not None:
+        saved = json.loads(args.from_json.read_text())
+        saved_args = argparse.Namespace(**{**vars(args), **saved["args"]})
+        print(report(saved_args, saved["machine"], saved["loadavg_start"], saved["loadavg_end"],
+                     saved["results"], saved["command"]))
+        return 0
     command = shlex.join(getattr(sys, "orig_argv", [sys.executable, *sys.argv]))
     machine = machine_info()
     load_start = os.getloadavg()
