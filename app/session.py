@@ -133,6 +133,7 @@ class Session:
         self._pending_records: deque[EpisodeRecord] = deque()  # ended, outcome not yet known
         self._estop_requested = threading.Event()
         self._abort_unacknowledged = False  # the leader button's next press acknowledges an abort
+        self._last_frame_index: dict[str, int] = {}  # per camera, the frame the last tick recorded
         self._kinematics = None
 
     # ------------------------------------------------------------------ lifecycle
@@ -254,9 +255,19 @@ class Session:
         self._on_saved_callbacks.append(callback)
 
     # ------------------------------------------------------------------ the control tick
+    def _first_deadline(self, period: float) -> float:
+        """Ticks half a period after the cameras' captures: a tick landing right next to a capture
+        would, with a millisecond of jitter, record one frame twice and lose the next."""
+        now = self.clock()
+        captures = [f.t_monotonic for f in (c.latest() for c in self.rig.cameras.values()) if f is not None]
+        if not captures:
+            return now + period
+        phase = max(captures) + period / 2.0
+        return phase + period * max(1, int((now - phase) // period) + 1)
+
     def _loop(self) -> None:
         period = self.config.period_s
-        next_deadline = self.clock() + period
+        next_deadline = self._first_deadline(period)
         last_tick = None
         while not self._stop.is_set():
             now = self.clock()
@@ -343,7 +354,13 @@ class Session:
         frame: dict = {}
         times = [self._to_realtime_ns(now), self._to_realtime_ns(follower.t_monotonic)]
         for cam in cfg.cameras:
-            latest = self.rig.cameras[cam.name].latest()
+            camera = self.rig.cameras[cam.name]
+            latest = camera.latest()
+            recorded = self._last_frame_index.get(cam.name)
+            if latest is not None and latest.index == recorded:
+                # The camera's clock drifted next to the tick's: its next frame is due within
+                # jitter, so wait a third of a period for it rather than record a repeat.
+                latest = camera.wait_for_frame(after_index=recorded, timeout=self.config.period_s / 3) or latest
             age = (now - latest.t_monotonic) if latest is not None else float("inf")
             if latest is None or age > cam.stale_after_s:
                 self._abort_episode(f"camera {cam.name!r} is stale (frame age {age:.2f} s); episode "
@@ -351,7 +368,8 @@ class Session:
                 return
             frame[f"observation.images.{cam.name}"] = latest.image
             times.append(self._to_realtime_ns(latest.t_monotonic))
-            self._timing.add_camera(cam.name, age, latest.index)
+            self._timing.add_camera(cam.name, max(age, 0.0), latest.index)
+            self._last_frame_index[cam.name] = latest.index
         state = np.empty(7, dtype=np.float32)
         state[:6] = follower.joints_rad
         state[6] = follower.gripper_m

@@ -81,6 +81,9 @@ class FakeCamera:
     def latest(self):
         return CameraFrame(image=self.image, t_monotonic=self.t, index=self.index)
 
+    def wait_for_frame(self, after_index=-1, timeout=None):
+        return None  # a fake camera never delivers between ticks
+
 
 @dataclass
 class FakeRig:
@@ -329,3 +332,28 @@ def test_stale_follower_aborts_the_episode(session, rig):
     clock.tick(session, 1, leader_pose=POSE)
     assert session.state == State.TELEOP
     assert "follower feedback lost" in session.messages[-1]
+
+
+def test_a_frame_due_within_jitter_is_waited_for_not_repeated(session, rig):
+    clock = Clock(rig)
+    clock.tick(session, 1, leader_pose=POSE)
+    session.command("start")
+    clock.tick(session, int(CONFIG.safety.engage_ramp_s / PERIOD) + 60, leader_pose=POSE)
+    assert session.state == State.RECORDING
+    late = rig.cameras["front"]
+    waited = []
+
+    def next_frame(after_index=-1, timeout=None):
+        waited.append(timeout)
+        return CameraFrame(image=late.image, t_monotonic=clock.t + 0.002, index=after_index + 1)
+
+    late.wait_for_frame = next_frame
+    # The front camera does not advance: its next frame is a millisecond late at this tick.
+    clock.t += PERIOD
+    rig.leader.set(POSE, clock.t)
+    rig.follower.t = clock.t
+    rig.cameras["wrist"].index += 1
+    rig.cameras["wrist"].t = clock.t - 0.01
+    session.tick(clock.t)
+    assert waited and waited[0] <= PERIOD / 3
+    assert session._timing.camera_repeats["front"] == 0
