@@ -62,7 +62,7 @@ class RecorderThread:
         self._writer: EpisodeDatasetWriter | None = None
         self._failed_message: str | None = None
         self._frames_in_episode = 0
-        self.busy = threading.Event()  # set while an episode is open or being saved
+        self._episode_open = False
 
     def start(self) -> None:
         self._thread.start()
@@ -73,7 +73,6 @@ class RecorderThread:
 
     # ------------------------------------------------------------------ producer side (tick)
     def begin(self, task: str) -> None:
-        self.busy.set()
         self.frames.put(_Begin(task))
 
     def add(self, frame: dict) -> bool:
@@ -89,11 +88,15 @@ class RecorderThread:
 
     # ------------------------------------------------------------------ writer side
     def _run(self) -> None:
+        if (self.raw_dir / "meta" / "info.json").exists():
+            self._prepare_next()  # an existing dataset: resume now, not at the first episode
         while True:
             item = self.frames.get()
             if item is _STOP:
-                if self._writer is not None:
+                if self._writer is not None and self._episode_open:
                     self._finish(_End(False, time.monotonic(), "shutdown", None))
+                elif self._writer is not None:
+                    self._close_prepared()
                 return
             try:
                 if isinstance(item, _Begin):
@@ -112,8 +115,30 @@ class RecorderThread:
         self._task = task
         self._failed_message = None
         self._frames_in_episode = 0
-        self._writer = EpisodeDatasetWriter(self.raw_dir, **self.writer_kwargs)
-        self._writer.open()
+        self._episode_open = True
+        if self._writer is None:
+            self._writer = EpisodeDatasetWriter(self.raw_dir, **self.writer_kwargs)
+            self._writer.open()
+
+    def _prepare_next(self) -> None:
+        """Opens the next episode's writer session right after a save, while nothing records:
+        opening takes a burst of interpreter time that would otherwise land in the first
+        ticks of the next episode."""
+        if self._writer is not None or not self.frames.empty():
+            return
+        try:
+            writer = EpisodeDatasetWriter(self.raw_dir, **self.writer_kwargs)
+            writer.open()
+            self._writer = writer
+        except Exception:  # noqa: BLE001 - the next begin() opens (and reports) again
+            log.warning("could not prepare the next episode's writer", exc_info=True)
+
+    def _close_prepared(self) -> None:
+        writer, self._writer = self._writer, None
+        try:
+            writer.discard()
+        except Exception:  # noqa: BLE001
+            log.warning("closing the prepared writer failed", exc_info=True)
 
     def _finish(self, end: _End) -> None:
         writer, self._writer = self._writer, None
@@ -137,6 +162,7 @@ class RecorderThread:
             log.exception("saving the episode failed")
             outcome = EpisodeOutcome("failed", None, length, f"{type(exc).__name__}: {exc}")
         self._failed_message = None
-        if self.frames.empty():
-            self.busy.clear()
+        self._episode_open = False
         self.on_outcome(outcome)
+        if outcome.kind != "failed":
+            self._prepare_next()
