@@ -258,7 +258,8 @@ def build_parser() -> argparse.ArgumentParser:
     res.add_argument("src", type=Path, metavar="SRC_ROOT", help="LeRobot v3.0 dataset directory (read only)")
     res.add_argument("dst", type=Path, metavar="DST_ROOT", help="standardized copy (created, or continued)")
     _add_selection_options(res)
-    res.add_argument("--workers", type=int, default=None, help="worker processes (default: usable CPUs)")
+    res.add_argument("--workers", type=int, default=None,
+                     help="worker processes, each copying one episode (default: one per two usable CPUs)")
     res.add_argument("--vcodec", default=None, help="video codec of the copy (default: the config's)")
     res.add_argument("--crf", type=int, default=None, help="video quality (default: the config's)")
     res.add_argument("--no-progress", action="store_true", help="no progress bar")

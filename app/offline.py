@@ -19,7 +19,9 @@ sessions, so :func:`app.datasets.repair_dataset` undoes whatever a kill leaves h
 the next run continues from :func:`app.standardize.pending_episodes`. Staging datasets are never
 adopted after a kill: a rerun deletes them and recomputes those episodes.
 (lerobot's own ``aggregate_datasets`` does not fit: it creates a new dataset from complete
-sources in one pass, re-packs video files, and is not resumable.)
+sources in one pass, re-packs video files, and is not resumable.) One worker runs in-process
+with the destination's own writer, no staging. The default pool has one worker per two CPUs:
+a single copy already overlaps decoding with its encoder threads (see CPUS_PER_WORKER).
 """
 
 from __future__ import annotations
@@ -480,12 +482,22 @@ def destination_lock(dst: Path):
             fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
 
 
-def default_worker_count() -> int:
+def usable_cpus() -> int:
     """Processes the machine can run at once (CPU affinity, not the host's core count)."""
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:
         return max(1, os.cpu_count() or 1)
+
+
+# One episode being copied keeps about 1.4 cores busy (decoding in the caller's thread, one
+# encoder thread per camera), measured with benchmarks/bench_offline.py: on 2 cores a second
+# worker gained nothing and cost 15 % more CPU, so the pool gets one worker per two CPUs.
+CPUS_PER_WORKER = 2
+
+
+def default_worker_count() -> int:
+    return max(1, usable_cpus() // CPUS_PER_WORKER)
 
 
 # ── appending a one-episode staging dataset to the destination ──────────────────────────
@@ -843,6 +855,7 @@ __all__ = [
     "UnsupportedDatasetVersionError",
     "check_destination",
     "default_worker_count",
+    "usable_cpus",
     "episode_timestamps",
     "isr_settings_from_config",
     "make_selector",

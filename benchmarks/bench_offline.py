@@ -117,7 +117,7 @@ def main() -> int:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from app.cli import quiet_ffmpeg
     from app.datasets import committed_episodes
-    from app.offline import default_worker_count
+    from app.offline import usable_cpus
 
     quiet_ffmpeg()
     src = args.cache / f"source-{args.episodes}"
@@ -127,7 +127,7 @@ def main() -> int:
     load_before = os.getloadavg()[0]
     rows = committed_episodes(src)
     frames = sum(int(r["length"]) for r in rows)
-    all_workers = args.workers or default_worker_count()
+    all_workers = args.workers or usable_cpus()
 
     # Runs alternate (1, N, 1, N, ...) so load from other processes on a shared machine hits both
     # alike; the fastest run of each is reported (the least disturbed one).
