@@ -549,14 +549,15 @@ def _markdown(numbers: dict, methods: list[Method], episodes: list[EpisodeResult
                          f"{_num(s['operator_max_ks'])} | {_num(s['episode_spread_cv'])} |")
         lowest_spread = min((m.key for m in methods), key=lambda k: spread[k]["operator_spread_cv"])
         lowest_ks = min((m.key for m in methods), key=lambda k: spread[k]["operator_max_ks"])
-        lines += ["", f"Measured on this dataset: the smallest spread of median steps across operators is "
-                      f"{labels[lowest_spread]}'s ({_num(spread[lowest_spread]['operator_spread_cv'])}), the most "
-                      f"alike step distributions (smallest max KS distance) are {labels[lowest_ks]}'s "
-                      f"({_num(spread[lowest_ks]['operator_max_ks'])}); {labels['uniform']} has "
-                      f"{_num(spread['uniform']['operator_spread_cv'])} and {_num(spread['uniform']['operator_max_ks'])}, "
-                      f"every frame {_num(spread[RAW_KEY]['operator_spread_cv'])} and "
-                      f"{_num(spread[RAW_KEY]['operator_max_ks'])}. "
-                      "With few episodes per operator these figures are noisy."]
+        fewest = min(sum(ep.operator == op for ep in episodes) for op in operator_names)
+        lines += ["", f"Measured on this dataset: smallest spread of median steps across operators: "
+                      f"{labels[lowest_spread]} ({_num(spread[lowest_spread]['operator_spread_cv'])}); most "
+                      f"alike step distributions (smallest max KS distance): {labels[lowest_ks]} "
+                      f"({_num(spread[lowest_ks]['operator_max_ks'])}). For comparison {labels['uniform']}: "
+                      f"{_num(spread['uniform']['operator_spread_cv'])} and {_num(spread['uniform']['operator_max_ks'])}; "
+                      f"every frame: {_num(spread[RAW_KEY]['operator_spread_cv'])} and "
+                      f"{_num(spread[RAW_KEY]['operator_max_ks'])}."
+                  + (f" With {fewest} episode(s) for some operator these figures are noisy." if fewest < 5 else "")]
     else:
         lines += ["| method | spread across episodes |", "|---|---:|"]
         lines += [f"| {labels[k]} | {_num(spread[k]['episode_spread_cv'])} |" for k in keys]
