@@ -29,8 +29,10 @@ test: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/isr-teleop demo
 
+# The quick benchmarks; bench_record.py (about 20 min) and bench_offline.py are run by hand.
 bench: $(STAMP)
 	$(PY) benchmarks/bench_isr.py
+	$(PY) benchmarks/bench_drivers.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info
