@@ -24,7 +24,7 @@ from app.mapping import JointMapping
 from app.session import EpisodeRecord, Snapshot
 from app.tui.app import MainScreen, QuitDialog, TaskDialog, TeleopApp
 from app.tui.preview import build_preview, isr_params
-from app.tui.widgets import EpisodeTable, IsrPreviewPanel, MessageLog, StateBanner
+from app.tui.widgets import EpisodeTable, IsrPreviewPanel, JointPanel, MessageLog, StateBanner
 
 SIZE = (150, 46)
 
@@ -295,13 +295,14 @@ def live_config(root: Path):
     config = with_overrides(load_config(), root=root, name="tui_live")
     # Small frames, and staleness limits that tolerate a loaded 2-core host: faults are not what
     # this test is about (the fake-session snapshots show them).
-    cameras = tuple(dataclasses.replace(c, width=320, height=240, stale_after_s=3.0) for c in config.cameras)
+    cameras = tuple(dataclasses.replace(c, width=320, height=240, stale_after_s=2.0 if c.name == "wrist" else 4.0)
+                    for c in config.cameras)
     return dataclasses.replace(
         config,
         cameras=cameras,
-        leader=dataclasses.replace(config.leader, stale_after_s=1.0),
+        leader=dataclasses.replace(config.leader, stale_after_s=3.0),
         follower=dataclasses.replace(config.follower, channel=f"tui-test-{uuid.uuid4().hex[:8]}",
-                                     feedback_timeout_s=1.0),
+                                     feedback_timeout_s=4.0),
         # The synthetic operator never presses the leader's buttons: only the keys drive the session.
         operator=dataclasses.replace(config.operator, idle_s=1000.0),
         safety=dataclasses.replace(config.safety, engage_ramp_s=0.5),
@@ -319,8 +320,21 @@ async def wait_for(pilot, predicate, what: str, timeout: float = 30.0) -> None:
     print(f"{what}: {time.monotonic() - started:.1f} s")
 
 
+@pytest.fixture()
+def keys_without_idle_wait(monkeypatch):
+    """Pilot.press waits, after each key, for the process to go idle (at most 1 s, twice). A process
+    running the 30 Hz tick, camera threads and the dataset writer never does, so every key would
+    cost 2 s; a short sleep is enough for the app to take the key before the test looks."""
+    import textual.app
+
+    async def brief_pause(min_sleep: float = 0.0, max_sleep: float = 1.0) -> None:
+        await asyncio.sleep(0.02)
+
+    monkeypatch.setattr(textual.app, "wait_for_idle", brief_pause)
+
+
 @run_async
-async def test_full_collection_on_the_simulated_rig(tmp_path):
+async def test_full_collection_on_the_simulated_rig(tmp_path, keys_without_idle_wait):
     from app.session import Session
     from app.standardize import read_episode
 
@@ -338,7 +352,7 @@ async def test_full_collection_on_the_simulated_rig(tmp_path):
 
         # The task for this run, typed in the dialog.
         await pilot.press("t", "ctrl+u", *"Stack the red block", "enter")
-        assert session.config.task == "Stack the red block"
+        await wait_for(pilot, lambda: session.config.task == "Stack the red block", "the task")
 
         await pilot.press("e")
         await wait_for(pilot, lambda: snap().state == "teleop", "engaged")
@@ -360,9 +374,30 @@ async def test_full_collection_on_the_simulated_rig(tmp_path):
         await pilot.press("right")
         await wait_for(pilot, lambda: snap().episodes[2].state == "saved", "episode 3 saved")
 
-        # The preview of a standardized copy appears once it is written.
-        await wait_for(pilot, lambda: "episode" in str(screen.query_one(IsrPreviewPanel).border_title)
-                       and screen.query_one("#preview-body").display, "the ISR preview", 60)
+        # The preview of a standardized copy appears once it is written, with the copy's figures.
+        panel = screen.query_one(IsrPreviewPanel)
+        await wait_for(pilot, lambda: panel.preview is not None, "the ISR preview", 60)
+        shown_preview = panel.preview
+        record = snap().episodes[0 if shown_preview.episode_index == 0 else 2]
+        assert shown_preview.raw_frames == record.frames
+        assert shown_preview.kept_frames == record.isr_frames
+        assert screen.query_one(JointPanel).size.height >= 8  # the live views keep their size
+
+        # The wrist camera's cable is pulled while recording: the episode is aborted, the screen
+        # says what happened and what to do, and c brings the camera back.
+        await pilot.press("space")
+        await wait_for(pilot, lambda: snap().state == "recording" and snap().episodes[-1].frames >= 5, "episode 4")
+        session.rig.sim.camera_sources["wrist"].close()
+        await wait_for(pilot, lambda: snap().episodes[-1].state == "aborted", "the abort")
+        alerts = screen.query_one("#alerts")
+        await wait_for(pilot, lambda: any("camera wrist unplugged" in a for a in alerts.alerts), "the alert")
+        await wait_for(pilot, lambda: any("camera 'wrist' is stale" in line
+                                          for line in screen.query_one(MessageLog).lines), "the message")
+        await pilot.press("c")
+        await wait_for(pilot, lambda: session.rig.cameras["wrist"].stats().status == "streaming", "the camera")
+        await wait_for(pilot, lambda: not any("camera" in a for a in alerts.alerts), "the alert to clear")
+        await pilot.press("space")  # the first press after an abort acknowledges it (as the leader's button)
+        await wait_for(pilot, lambda: "abort acknowledged" in snap().messages[-1], "the acknowledgement")
 
         # E-stop, then reset.
         await pilot.press("x")
@@ -375,9 +410,9 @@ async def test_full_collection_on_the_simulated_rig(tmp_path):
         # Record once more and quit while recording: the dialog asks, d discards it, then the
         # session closes after writing every standardized copy.
         await pilot.press("space")
-        await wait_for(pilot, lambda: snap().state == "recording", "episode 4")
+        await wait_for(pilot, lambda: snap().state == "recording", "episode 5")
         await pilot.press("q")
-        assert isinstance(app.screen, QuitDialog)
+        await wait_for(pilot, lambda: isinstance(app.screen, QuitDialog), "the quit dialog")
         await pilot.press("d")
         await wait_for(pilot, lambda: session.state.value == "disconnected", "the session to close", 90)
         await pilot.pause(0.2)

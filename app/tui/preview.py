@@ -31,7 +31,7 @@ class IsrPreview:
     episode_index: int
     fps: int
     time_s: np.ndarray  # capture time of each raw frame, from the first
-    speed_m_s: np.ndarray  # end-effector speed at each raw frame
+    speed_m_s: np.ndarray  # end-effector speed at each raw frame, averaged over SPEED_WINDOW_S
     kept_indices: np.ndarray  # raw frames the standardized copy kept
     before: ResampleSummary  # every raw frame
     after: ResampleSummary  # the kept frames
@@ -61,12 +61,20 @@ def isr_params(settings: ISRSettings) -> ISRParams:
                      gripper_merge_gap=settings.gripper_merge_gap)
 
 
-def frame_speeds(positions: np.ndarray, times_s: np.ndarray) -> np.ndarray:
-    """Speed at each frame: central differences over the (possibly uneven) capture times."""
+SPEED_WINDOW_S = 0.15  # a short moving mean: tick jitter makes frame-to-frame speeds noisy to look at
+
+
+def frame_speeds(positions: np.ndarray, times_s: np.ndarray, fps: int) -> np.ndarray:
+    """Speed at each frame: central differences over the (possibly uneven) capture times, then a
+    centred moving mean over about SPEED_WINDOW_S."""
     if len(positions) < 2 or not np.all(np.diff(times_s) > 0):
         return np.zeros(len(positions))
-    velocity = np.gradient(positions, times_s, axis=0)
-    return np.linalg.norm(velocity, axis=1)
+    speed = np.linalg.norm(np.gradient(positions, times_s, axis=0), axis=1)
+    window = max(1, int(round(SPEED_WINDOW_S * fps)) | 1)  # odd, so the mean is centred
+    if window == 1 or len(speed) < window:
+        return speed
+    padded = np.pad(speed, window // 2, mode="edge")
+    return np.convolve(padded, np.ones(window) / window, mode="valid")
 
 
 def build_preview(episode_index: int, positions, times_s, kept_indices, gripper, *, params: ISRParams,
@@ -79,7 +87,7 @@ def build_preview(episode_index: int, positions, times_s, kept_indices, gripper,
     before = summarize(positions, times_s, everything, gripper, params=params)
     after = summarize(positions, times_s, kept, gripper, params=params)
     return IsrPreview(episode_index=episode_index, fps=fps, time_s=times_s,
-                      speed_m_s=frame_speeds(positions, times_s), kept_indices=kept, before=before, after=after,
+                      speed_m_s=frame_speeds(positions, times_s, fps), kept_indices=kept, before=before, after=after,
                       meta=dict(meta or {}))
 
 

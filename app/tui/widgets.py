@@ -321,12 +321,15 @@ class IsrPreviewPanel(Vertical):
     def show_message(self, message: str) -> None:
         self.query_one("#preview-note", Static).update(message)
 
+    preview: IsrPreview | None = None
+
     def show(self, preview: IsrPreview) -> None:
+        self.preview = preview
         self.border_title = f"ISR preview · episode {preview.episode_index}"
         plot = self.query_one("#speed-plot", PlotextPlot)
         plt = plot.plt
         plt.clear_figure()
-        plt.title("end-effector speed (m/s) over capture time (s)")
+        plt.title("end-effector speed (m/s, 0.15 s mean) over capture time (s)")
         if len(preview.time_s):
             plt.plot(preview.time_s.tolist(), preview.speed_m_s.tolist(), label="raw frames",
                      marker="braille", color="blue")
