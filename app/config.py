@@ -124,6 +124,7 @@ class DatasetSettings:
     video_codec: str = "h264"
     encoder_threads: int = 1
     crf: int = 23
+    video_preset: str | None = None  # encoder speed preset (h264: ultrafast..veryslow); None: writer default
 
 
 @dataclass(frozen=True)
@@ -375,6 +376,13 @@ def _isr(s: _Section, base: ISRSettings) -> ISRSettings:
     return out
 
 
+def _optional_string(s: _Section, name: str) -> str | None:
+    value = s._get(name, None)
+    if value is not None and (not isinstance(value, str) or not value):
+        raise ConfigError(f"{s.key(name)} = {value!r}: expected a non-empty string")
+    return value
+
+
 def _dataset(s: _Section, base_dir: Path) -> DatasetSettings:
     root = Path(s.string("root", "data")).expanduser()
     if not root.is_absolute():
@@ -388,7 +396,16 @@ def _dataset(s: _Section, base_dir: Path) -> DatasetSettings:
         video_codec=s.string("video_codec", "h264", choices=VIDEO_CODECS),
         encoder_threads=s.integer("encoder_threads", 1, lo=1, hi=16),
         crf=s.integer("crf", 23, lo=0, hi=63),
+        video_preset=_optional_string(s, "video_preset"),
     )
+    x264_presets = ("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow", "slower",
+                    "veryslow")
+    if out.video_preset is not None and out.video_codec in ("h264", "hevc") and out.video_preset not in x264_presets:
+        raise ConfigError(f"{s.key('video_preset')} = {out.video_preset!r}: for {out.video_codec} allowed "
+                          f"values are {', '.join(x264_presets)}")
+    if out.video_preset is not None and out.video_codec not in ("h264", "hevc") and not out.video_preset.isdigit():
+        raise ConfigError(f"{s.key('video_preset')} = {out.video_preset!r}: for {out.video_codec} give the "
+                          "encoder's numeric preset (e.g. \"12\") or remove the key")
     s.check_unknown()
     return out
 

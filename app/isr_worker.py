@@ -33,7 +33,8 @@ class CopyProgress:
 
 
 def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
-                 encoder_threads: int, crf: int, gripper_max_m: float, requests, events) -> None:
+                 encoder_threads: int, crf: int, preset: str | None, gripper_max_m: float, requests,
+                 events) -> None:
     try:
         os.nice(10)
     except OSError:
@@ -51,7 +52,7 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
     quiet_ffmpeg()
 
     selector = isr_selector(isr, gripper_max_m=gripper_max_m)
-    writer_kwargs = {"encoder_threads": encoder_threads, "crf": crf}
+    writer_kwargs = {"encoder_threads": encoder_threads, "crf": crf, "preset": preset}
     parent = os.getppid()
     while True:
         try:
@@ -111,13 +112,13 @@ class StandardizedCopyWorker:
     """Front end in the recording process; the work happens in a spawned child process."""
 
     def __init__(self, raw_dir: Path, isr_dir: Path, isr: ISRSettings, *, vcodec: str,
-                 encoder_threads: int, crf: int, gripper_max_m: float):
+                 encoder_threads: int, crf: int, gripper_max_m: float, preset: str | None = None):
         ctx = mp.get_context("spawn")
         self._requests = ctx.Queue()
         self._events = ctx.Queue()
         self._process = ctx.Process(
             target=_worker_main, name="isr-copy",
-            args=(str(raw_dir), str(isr_dir), isr, vcodec, encoder_threads, crf, gripper_max_m,
+            args=(str(raw_dir), str(isr_dir), isr, vcodec, encoder_threads, crf, preset, gripper_max_m,
                   self._requests, self._events),
             daemon=True)
         self._lock = threading.Lock()

@@ -167,12 +167,12 @@ class Session:
         self.recorder = RecorderThread(
             cfg.raw_dir, fps=cfg.fps, features=self.features, robot_type=ROBOT_TYPE,
             vcodec=cfg.dataset.video_codec, encoder_threads=cfg.dataset.encoder_threads,
-            crf=cfg.dataset.crf, on_outcome=self._outcomes.put)
+            crf=cfg.dataset.crf, preset=cfg.dataset.video_preset, on_outcome=self._outcomes.put)
         self.recorder.start()
         self.copier = StandardizedCopyWorker(
             cfg.raw_dir, cfg.isr_dir, cfg.isr, vcodec=cfg.dataset.video_codec,
             encoder_threads=cfg.dataset.encoder_threads, crf=cfg.dataset.crf,
-            gripper_max_m=cfg.gripper.stroke_max_m)
+            preset=cfg.dataset.video_preset, gripper_max_m=cfg.gripper.stroke_max_m)
         self.copier.start()
         if cfg.raw_dir.exists():
             self.copier.request_sync()  # completes any copy a crash left pending
