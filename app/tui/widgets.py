@@ -156,6 +156,7 @@ class JointRow:
     leader: float | None  # the leader's pose mapped into follower joint space
     command: float | None  # what the follower is commanded (after clamping and the step limit)
     follower: float | None  # measured
+    warn_near_limits: bool = True  # False for the gripper: fully open or closed is normal use
 
 
 def limit_level(value: float | None, lo: float, hi: float) -> str:
@@ -175,10 +176,10 @@ LIMIT_STYLES = {"ok": "", "near": "bold yellow", "at": "bold red"}
 GAUGE_WIDTH = 11
 
 
-def gauge(value: float | None, lo: float, hi: float, width: int = GAUGE_WIDTH) -> Text:
+def gauge(value: float | None, lo: float, hi: float, width: int = GAUGE_WIDTH, warn: bool = True) -> Text:
     """Where the value sits between the limits: ``[······●·······]``."""
     cells = ["·"] * width
-    level = limit_level(value, lo, hi)
+    level = limit_level(value, lo, hi) if warn else "ok"
     if value is not None and math.isfinite(value) and hi > lo:
         position = round((min(max(value, lo), hi) - lo) / (hi - lo) * (width - 1))
         cells[position] = "●"
@@ -205,10 +206,12 @@ class JointPanel(Static):
             def cell(value: float | None) -> Text:
                 if value is None or not math.isfinite(value):
                     return Text("—", style="dim")
-                return Text(f"{value:+.{digits}f}", style=LIMIT_STYLES[limit_level(value, row.lo, row.hi)])
+                level = limit_level(value, row.lo, row.hi) if row.warn_near_limits else "ok"
+                return Text(f"{value:+.{digits}f}", style=LIMIT_STYLES[level])
 
             table.add_row(row.name, f"{row.lo:+.{digits}f}", cell(row.leader), cell(row.command),
-                          cell(row.follower), f"{row.hi:+.{digits}f}", gauge(row.follower, row.lo, row.hi))
+                          cell(row.follower), f"{row.hi:+.{digits}f}",
+                          gauge(row.follower, row.lo, row.hi, warn=row.warn_near_limits))
         return table
 
 
@@ -493,7 +496,7 @@ def joint_rows(snapshot, mapping, safety, gripper_settings) -> tuple[JointRow, .
     leader_gripper = None if snapshot.leader_gripper is None else mapping.follower_gripper(snapshot.leader_gripper)
     rows.append(JointRow("gripper", gripper_settings.stroke_min_m, gripper_settings.stroke_max_m,
                          metres(leader_gripper), metres(snapshot.command_gripper),
-                         metres(snapshot.follower_gripper)))
+                         metres(snapshot.follower_gripper), warn_near_limits=False))
     return tuple(rows)
 
 
