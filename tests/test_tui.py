@@ -253,7 +253,8 @@ async def test_quit_while_recording_asks_and_saves():
         assert isinstance(app.screen, QuitDialog)
         await pilot.press("escape")  # Esc in the dialog: keep recording
         assert isinstance(app.screen, MainScreen) and session.closed_with is None
-        await pilot.press("q")
+        await pilot.press("ctrl+q")  # Textual's own quit key asks too
+        assert isinstance(app.screen, QuitDialog)
         await pilot.press("x")  # the e-stop also works over the dialog
         assert session.commands == ["estop"]
         await pilot.press("s")

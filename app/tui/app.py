@@ -215,6 +215,7 @@ class MainScreen(Screen):
     def __init__(self):
         super().__init__()
         self._rig_rows: tuple = ()
+        self._view_problem: str | None = None  # the screen's own trouble reading the session, if any
         self._preview_requested: int | None = None
         self.last_snapshot = None
 
@@ -265,24 +266,28 @@ class MainScreen(Screen):
         except Exception as exc:  # noqa: BLE001 - a driver mid-reconnect must not take the screen down
             log.exception("reading the rig status")
             self._rig_rows = ()
-            self.query_one(AlertBar).alerts = (f"rig status unavailable: {type(exc).__name__}: {exc}",)
+            self._view_problem = f"rig status unavailable: {type(exc).__name__}: {exc}"
             return
+        self._view_problem = None
         self.query_one(RigStatus).rows = self._rig_rows
 
     def refresh_view(self) -> None:
         phase = self.app.phase
-        banner = self.query_one(StateBanner)
         if phase != "running":
+            banner = self.query_one(StateBanner)
             banner.state = phase
             banner.timer = ""
             return
         try:
             snapshot = self.session.snapshot()
-        except Exception as exc:  # noqa: BLE001
-            log.exception("reading the session snapshot")
+            self._show(snapshot)
+        except Exception as exc:  # noqa: BLE001 - said on screen; a timer that raises would end the app
+            log.exception("showing the session snapshot")
             self.query_one(AlertBar).alerts = (f"session status unavailable: {type(exc).__name__}: {exc}",)
-            return
+
+    def _show(self, snapshot) -> None:
         self.last_snapshot = snapshot
+        banner = self.query_one(StateBanner)
         banner.state = snapshot.state
         recording = snapshot.state == "recording"
         number = snapshot.episodes[-1].number if recording and snapshot.episodes else None
@@ -301,7 +306,8 @@ class MainScreen(Screen):
         else:
             progress.hide()
         self.query_one(MessageLog).lines = tuple(snapshot.messages[-MessageLog.max_lines:])
-        self.query_one(AlertBar).alerts = rig_alerts(self._rig_rows, snapshot.state)
+        alerts = rig_alerts(self._rig_rows, snapshot.state)
+        self.query_one(AlertBar).alerts = alerts + ((self._view_problem,) if self._view_problem else ())
         self._request_preview(snapshot)
 
     def _request_preview(self, snapshot) -> None:
@@ -498,6 +504,10 @@ class TeleopApp(App[int]):
         except Exception as exc:  # noqa: BLE001
             log.exception("emergency stop")
             self.notify(f"emergency stop failed: {exc}", severity="error")
+
+    async def action_quit(self) -> None:
+        """Textual's own ctrl+q: quit the same careful way as q."""
+        self.request_quit()
 
     def request_quit(self) -> None:
         """q / Esc: confirm while recording or while copies are due, then close the session."""

@@ -266,11 +266,16 @@ class EpisodeTable(Static):
 class CopyProgress(Horizontal):
     """Progress of the standardized copy being written; hidden while none is."""
 
+    _shown: tuple | None = None
+
     def compose(self) -> ComposeResult:
         yield Static(id="copy-label")
         yield ProgressBar(total=1, show_eta=False, id="copy-bar")
 
     def show(self, episode_index: int | None, done: int, total: int, pending: int) -> None:
+        if self._shown == (episode_index, done, total, pending) and self.display:
+            return
+        self._shown = (episode_index, done, total, pending)
         name = "episode" if episode_index is None else f"episode {episode_index}"
         label = f"ISR copy of {name}: {done}/{total} frames"
         if pending > 1:
