@@ -442,3 +442,35 @@ async def test_full_collection_on_the_simulated_rig(tmp_path, keys_without_idle_
     for directory in (config.raw_dir, config.isr_dir):
         dataset = LeRobotDataset(f"local/{directory.name}", root=directory)
         assert dataset.meta.total_episodes == 2
+
+
+# --------------------------------------------------------------------------- views
+def test_limit_levels_by_share_of_the_range():
+    from app.tui.widgets import limit_level
+
+    assert limit_level(0.0, -1.0, 1.0) == "ok"
+    assert limit_level(0.9, -1.0, 1.0) == "near"  # 5 % of the range from the limit
+    assert limit_level(-0.99, -1.0, 1.0) == "at"
+    assert limit_level(1.2, -1.0, 1.0) == "at"  # beyond it
+    assert limit_level(None, -1.0, 1.0) == "ok"
+
+
+def test_episode_rows_name_the_copy_being_written():
+    from app.tui.widgets import episode_rows
+
+    snapshot = FakeSession("saved").snapshot()
+    snapshot.episodes.append(_saved(3, 2, 300, None))
+    snapshot.isr_progress = (None, 40, 388)  # a worker that does not say which episode
+    copies = [row.copy for row in episode_rows(snapshot)]
+    assert copies == ["written", "writing 40/388", "queued"]
+
+
+def test_alerts_say_what_to_do():
+    from app.tui.widgets import rig_alerts, rig_rows
+
+    session = FakeSession("camera_fault")
+    session.rig.leader = _leader(stale=True)
+    alerts = rig_alerts(rig_rows(session.rig, session.config), "teleop")
+    assert any("leader stale" in a and "USB cable" in a for a in alerts)
+    assert any("camera wrist unplugged" in a and "press c" in a for a in alerts)
+    assert rig_alerts(rig_rows(FakeSession("idle").rig, session.config), "estop")[0].startswith("EMERGENCY STOP")
