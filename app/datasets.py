@@ -671,6 +671,34 @@ def compact_episode_metadata(root: str | Path, files: list[Path] | None = None) 
 # ── writer ──────────────────────────────────────────────────────────────────────────────
 
 
+def _skip_embedding_without_images() -> None:
+    """lerobot 0.6.1 runs `embed_images` on every saved episode: a per-row `datasets.map` that
+    costs about 1 ms a frame even when no column holds an image (ours are all video), so
+    save() grew to 10 s for a 5-minute episode. Skip it when there is nothing to embed."""
+    import datasets
+    from lerobot.datasets import dataset_writer
+
+    original = dataset_writer.embed_images
+    if getattr(original, "skips_without_images", False):
+        return
+
+    def has_images(feature) -> bool:
+        if isinstance(feature, datasets.Image):
+            return True
+        if isinstance(feature, dict):
+            return any(has_images(f) for f in feature.values())
+        if isinstance(feature, (list, tuple)):
+            return any(has_images(f) for f in feature)
+        inner = getattr(feature, "feature", None)
+        return inner is not None and has_images(inner)
+
+    def embed_images(dataset):
+        return original(dataset) if has_images(dict(dataset.features)) else dataset
+
+    embed_images.skips_without_images = True
+    dataset_writer.embed_images = embed_images
+
+
 def _quiet_torchcodec_warning() -> None:
     """torchcodec cannot load without system FFmpeg libs and logs a long traceback on every
     import; lerobot falls back to PyAV, which is what this product uses anyway."""
@@ -908,6 +936,8 @@ class EpisodeDatasetWriter:
         """lerobot's own writer (what LeRobotDataset.create/resume wrap) on `meta`."""
         from lerobot.datasets.dataset_writer import DatasetWriter
         from lerobot.datasets.video_utils import StreamingVideoEncoder
+
+        _skip_embedding_without_images()
 
         encoder = self._encoder_config()
         writer = DatasetWriter(
