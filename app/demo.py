@@ -22,7 +22,10 @@ from app.episode_log import read_recording_meta
 
 def _load_dataset(path: Path):
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    from app.datasets import _quiet_torchcodec_warning
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    _quiet_torchcodec_warning()  # lerobot falls back to PyAV; its long traceback is noise here
 
     return LeRobotDataset(f"local/{path.parent.name}_{path.name}", root=path)
 
