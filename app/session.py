@@ -219,7 +219,7 @@ class Session:
             if wait_for_copies:
                 self.copier.request_sync()
             self.copier.stop(wait=wait_for_copies)
-            self._apply_copier_events([])
+            self._apply_copier_events(sync=True)
         self.rig.disconnect()
         self.state = State.DISCONNECTED
 
@@ -297,8 +297,7 @@ class Session:
         """One control tick. Public so tests can drive the session with a fake clock."""
         cfg = self.config
         self._drain_outcomes()
-        if self.copier is not None:
-            self._apply_copier_events(self.copier.poll())
+        self._apply_copier_events()
         leader = self.rig.leader.latest()
         follower = self.rig.follower.state()
         self._leader, self._follower = leader, follower
@@ -555,14 +554,17 @@ class Session:
             elif record.state != "aborted":
                 record.state = "discarded"
 
-    def _apply_copier_events(self, _events) -> None:
+    def _apply_copier_events(self, *, sync: bool = False) -> None:
+        """Runs every tick: one non-blocking poll, and work only when a copy finished (or with
+        ``sync``, after the worker stopped and its last events were drained by ``stop``)."""
         if self.copier is None:
             return
-        self.copier.poll()
-        by_index = {r.episode_index: r for r in self.episodes if r.episode_index is not None}
-        for episode_index, kept, _total in self.copier.completed:
-            if episode_index in by_index:
-                by_index[episode_index].isr_frames = kept
+        events = self.copier.poll()
+        if sync or any(event[0] == "done" for event in events):
+            by_index = {r.episode_index: r for r in self.episodes if r.episode_index is not None}
+            for episode_index, kept, _total in self.copier.completed:
+                if episode_index in by_index:
+                    by_index[episode_index].isr_frames = kept
         while self.copier.errors:
             self._say(f"standardized copy failed: {self.copier.errors.pop(0)}")
 
