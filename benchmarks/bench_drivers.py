@@ -63,6 +63,7 @@ from sim_drivers.alicia_d import LeaderPose, SimAliciaD  # noqa: E402
 from sim_drivers.camera import SimCameraSource, SimScene  # noqa: E402
 from sim_drivers.operator import SyntheticOperator  # noqa: E402
 from sim_drivers.piper import SimPiper  # noqa: E402
+from machine import cpu_model, usable_cores  # noqa: E402 - beside this script
 
 CAMERA_VIEWS = ("front", "wrist")
 # Feedback ID groups of the Piper (base IDs, feedback offset 0).
@@ -587,16 +588,8 @@ class Run:
 
 
 def machine_info() -> dict:
-    model = "unknown"
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith(("model name", "hardware", "cpu model")):
-                model = line.split(":", 1)[1].strip()
-                break
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        usable = os.cpu_count() or 0
+    model = cpu_model()
+    usable = usable_cores()
     return {
         "nproc": usable,
         "cpu_count": os.cpu_count(),

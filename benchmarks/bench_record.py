@@ -62,6 +62,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from machine import cpu_model, usable_cores  # noqa: E402 - beside this script
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -269,16 +270,8 @@ def camera_deltas(before: dict, after: dict) -> dict[str, dict]:
 
 
 def machine_info() -> dict:
-    model = "unknown"
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith(("model name", "hardware", "cpu model")):
-                model = line.split(":", 1)[1].strip()
-                break
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        usable = os.cpu_count() or 0
+    model = cpu_model()
+    usable = usable_cores()
     mem_mb = None
     with contextlib.suppress(OSError, ValueError, IndexError):
         for line in Path("/proc/meminfo").read_text().splitlines():
