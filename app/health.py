@@ -1,0 +1,111 @@
+"""The rig's health as the operator reads it: one row per device, and alerts that say what to do.
+
+Built in the recording process from the drivers' own counters at a low rate (reading them takes
+locks on driver threads), published in the session's snapshots, and drawn by any front end.
+"""
+
+from __future__ import annotations
+
+import math
+
+from app.snapshot import DeviceRow
+
+JOINT_FEEDBACK_ID = 0x2A5  # the follower's first joint-feedback frame: its rate is the feedback rate
+
+
+def format_age(seconds: float | None) -> str:
+    if seconds is None or not math.isfinite(seconds):
+        return "none yet"
+    if seconds < 1.0:
+        return f"{seconds * 1e3:.0f} ms"
+    return f"{seconds:.1f} s"
+
+
+def _nonzero(counters: dict[str, int]) -> str:
+    shown = [f"{name} {value}" for name, value in counters.items() if value]
+    return ", ".join(shown) if shown else "none"
+
+
+def leader_row(leader) -> DeviceRow:
+    if leader is None:
+        return DeviceRow("leader", "fault", "not connected", "", "", "", "")
+    stats = leader.stats()
+    try:
+        info = leader.info
+        identity = f"{info.serial or 'no serial'} · fw {info.firmware or '?'} {info.protocol}"
+    except Exception:  # noqa: BLE001 - no version read yet
+        identity = "—"
+    if not stats.connected:
+        health, status = "fault", "disconnected"
+    elif stats.stale:
+        health, status = "fault", "stale"
+    else:
+        health, status = "ok", "connected"
+    errors = _nonzero({"timeouts": stats.timeouts, "resyncs": stats.resyncs,
+                       "rejected": stats.rejected_implausible, "port errors": stats.port_errors,
+                       "reconnects": stats.reconnects})
+    return DeviceRow("leader", health, status, f"{stats.achieved_hz:.0f} Hz", format_age(stats.sample_age_s),
+                     errors, identity, stats.last_error or "")
+
+
+def follower_row(follower, channel: str) -> DeviceRow:
+    if follower is None:
+        return DeviceRow("follower", "fault", "not connected", "", "", "", "")
+    state = follower.state()
+    stats = follower.stats()
+    if not getattr(follower, "connected", True):
+        health, status = "fault", "disconnected"
+    elif state.stale:
+        health, status = "fault", "no feedback"
+    elif state.estopped:
+        health, status = "warn", "e-stopped"
+    else:
+        health, status = "ok", "connected"
+    errors = _nonzero({"malformed": stats.malformed_frames, "error frames": stats.error_frames,
+                       "send errors": stats.send_errors, "receive errors": stats.bus_receive_errors,
+                       "clamped": stats.clamped_commands, "refused": stats.refused_commands})
+    rate = state.rates_hz.get(JOINT_FEEDBACK_ID, 0.0)
+    return DeviceRow("follower", health, status, f"{rate:.0f} Hz", format_age(state.feedback_age_s), errors,
+                     f"fw {follower.firmware} · {channel}", state.stale_reason or stats.last_send_error or "")
+
+
+def camera_row(name: str, camera, settings) -> DeviceRow:
+    if camera is None:
+        return DeviceRow(f"camera {name}", "fault", "not connected", "", "", "", "")
+    stats = camera.stats()
+    health = {"streaming": "ok", "starting": "warn"}.get(stats.status, "fault")
+    errors = _nonzero({"dropped": stats.dropped})
+    identity = "—"
+    if settings is not None:
+        identity = settings.backend + (f" SN {settings.serial}" if settings.serial else
+                                       f" {settings.device}" if settings.device is not None else "")
+    return DeviceRow(f"camera {name}", health, stats.status, f"{stats.achieved_fps:.0f} fps",
+                     format_age(stats.latest_age_s), errors, identity, stats.last_error or "")
+
+
+def rig_rows(rig, config) -> tuple[DeviceRow, ...]:
+    rows = [leader_row(rig.leader), follower_row(rig.follower, config.follower.channel)]
+    for cam in config.cameras:
+        rows.append(camera_row(cam.name, rig.cameras.get(cam.name), cam))
+    return tuple(rows)
+
+
+def rig_alerts(rows: tuple[DeviceRow, ...], state: str) -> tuple[str, ...]:
+    """One line per fault, saying what happened and what to do."""
+    out = []
+    if state == "estop":
+        out.append("EMERGENCY STOP: the follower is stopped. Press r to reset, then e to engage.")
+    for row in rows:
+        if row.health != "fault" or row.status == "not connected":
+            continue
+        why = f" ({row.problem})" if row.problem else ""
+        if row.name == "leader":
+            out.append(f"leader {row.status}{why}, last sample {row.age} ago: the follower holds its pose — "
+                       "check the leader's USB cable and power.")
+        elif row.name == "follower":
+            out.append(f"follower: {row.status}{why}: recording aborts while feedback is lost — check the CAN "
+                       "cable and the arm's power; press r if it e-stopped.")
+        else:
+            out.append(f"{row.name} {row.status}{why}: recording aborts until it streams again — check its "
+                       "cable, then press c to reconnect it.")
+    return tuple(out)
