@@ -135,6 +135,15 @@ class DaemonSettings:
 
 
 @dataclass(frozen=True)
+class TimingSettings:
+    """Scheduling of the recording process's control tick and device I/O threads."""
+
+    realtime_priority: int = 40  # SCHED_FIFO priority where permitted; 0 = never ask for it
+    nice: int = -5  # niceness asked for instead when SCHED_FIFO is not permitted
+    switch_interval_s: float = 0.001  # the interpreter's thread switch interval (default 5 ms)
+
+
+@dataclass(frozen=True)
 class OperatorSettings:
     """The synthetic demonstrator of the simulated rig."""
 
@@ -163,6 +172,7 @@ class RigConfig:
     dataset: DatasetSettings = DatasetSettings()
     daemon: DaemonSettings = DaemonSettings()
     operator: OperatorSettings = OperatorSettings()
+    timing: TimingSettings = TimingSettings()
 
     @property
     def period_s(self) -> float:
@@ -420,6 +430,16 @@ def _daemon(s: _Section) -> DaemonSettings:
     return out
 
 
+def _timing(s: _Section) -> TimingSettings:
+    out = TimingSettings(
+        realtime_priority=s.integer("realtime_priority", 40, lo=0, hi=99),
+        nice=s.integer("nice", -5, lo=-20, hi=19),
+        switch_interval_s=s.number("switch_interval_s", 0.001, lo=0.0001, hi=0.1),
+    )
+    s.check_unknown()
+    return out
+
+
 def _operator(s: _Section) -> OperatorSettings:
     styles = s._get("styles", list(OPERATOR_STYLES))
     if not isinstance(styles, list) or not styles or any(x not in OPERATOR_STYLES for x in styles):
@@ -502,6 +522,7 @@ def parse_config(data: dict, source: Path = DEFAULT_CONFIG, *, base_dir: Path | 
         dataset=_dataset(top.table("dataset"), base_dir or Path.cwd()),
         daemon=_daemon(top.table("daemon")),
         operator=_operator(top.table("operator")),
+        timing=_timing(top.table("timing")),
     )
     top.check_unknown()
     return config

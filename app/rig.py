@@ -165,6 +165,14 @@ class Rig:
     def __exit__(self, *exc) -> None:
         self.disconnect()
 
+    def io_thread_ids(self) -> dict[str, int]:
+        """The devices' I/O threads (leader poll, CAN receive, camera capture) by name."""
+        out: dict[str, int] = {}
+        for device in (self.leader, self.follower, *self.cameras.values()):
+            if device is not None:
+                out.update(device.io_thread_ids())
+        return out
+
     def describe(self) -> dict:
         """Firmware and serial numbers read at connect, for logs and the TUI."""
         out: dict = {"simulated": self.config.simulated}

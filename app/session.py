@@ -18,22 +18,26 @@ import sys
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
+from app.commands import SESSION_COMMANDS
 from app.config import RigConfig
 from app.features import build_features, ROBOT_TYPE
+from app.health import rig_alerts
 from app.isr_worker import StandardizedCopyWorker
 from app.mapping import EngageRamp, SafetyFilter
 from app.recorder import EpisodeOutcome, RecorderThread
 from app.rig import Rig
+from app.snapshot import DeviceRow, EpisodeView, EventLog, Snapshot
 from app.timing import EpisodeTiming
 
 log = logging.getLogger(__name__)
 
 
 class State(str, enum.Enum):
+    STARTING = "starting"  # repairing the datasets, connecting the rig
     DISCONNECTED = "disconnected"
     IDLE = "idle"
     ENGAGING = "engaging"
@@ -43,8 +47,11 @@ class State(str, enum.Enum):
     ESTOP = "estop"
 
 
-# Commands accepted by ``Session.command``.
-COMMANDS = ("start", "save", "discard", "toggle", "engage", "disengage", "estop", "reset", "stop_loop")
+# Commands accepted by ``Session.command``: the session's entries of the command table, and the
+# loop's own stop.
+COMMANDS = (*SESSION_COMMANDS, "stop_loop")
+# Loop figures (rate, p99 period error) are recomputed every this many ticks for the snapshots.
+FIGURES_EVERY_TICKS = 15
 
 
 @dataclass
@@ -68,31 +75,10 @@ class EpisodeRecord:
             return None
         return self.isr_frames / self.frames
 
-
-@dataclass
-class Snapshot:
-    """A consistent view for displays and the control socket's status command."""
-
-    state: str
-    task: str
-    episode_elapsed_s: float
-    leader_joints: np.ndarray | None
-    leader_gripper: float | None
-    leader_age_s: float | None
-    follower_joints: np.ndarray | None
-    follower_gripper: float | None
-    follower_age_s: float | None
-    command_joints: np.ndarray | None
-    command_gripper: float | None
-    loop_hz: float
-    period_error_p99_ms: float
-    overruns: int
-    saved_episodes: int
-    isr_pending: int
-    isr_progress: tuple[int, int, int] | None
-    episodes: list[EpisodeRecord]
-    messages: list[str]
-    ready: bool  # nothing pending: no open episode, no save in flight, no standardized copy due
+    def view(self) -> EpisodeView:
+        return EpisodeView(number=self.number, state=self.state, episode_index=self.episode_index,
+                           frames=self.frames, duration_s=self.duration_s, isr_frames=self.isr_frames,
+                           message=self.message, save_latency_s=self.save_latency_s)
 
 
 class Session:
@@ -109,6 +95,7 @@ class Session:
         self._stop = threading.Event()
         self._outcomes: queue.Queue = queue.Queue()
         self.messages: deque[str] = deque(maxlen=50)
+        self.events = EventLog()
         self.episodes: list[EpisodeRecord] = []
         self.saved_count = 0
         self.last_command: np.ndarray | None = None
@@ -133,14 +120,32 @@ class Session:
         self._pending_records: deque[EpisodeRecord] = deque()  # ended, outcome not yet known
         self._estop_requested = threading.Event()
         self._abort_unacknowledged = False  # the leader button's next press acknowledges an abort
+        self._closing = False  # close() has begun: no new episode
+        self._snapshot_lock = threading.Lock()  # snapshots built off the tick (the loop is not running)
         self._last_frame_index: dict[str, int] = {}  # per camera, the frame the last tick recorded
         self._kinematics = None
+        # What the snapshots are built from; the tick is their only writer.
+        self._published: Snapshot | None = None
+        self._devices: tuple[DeviceRow, ...] = ()  # set by whoever watches the rig's health
+        self._alerts: tuple[str, ...] = ()
+        self._alerts_from: tuple = ()  # (devices, state) the alerts were built from
+        self._episode_views: tuple[EpisodeView, ...] = ()
+        self._episodes_changed = True
+        self._isr_pending = 0
+        self._loop_figures = (0.0, 0.0)  # (rate Hz, p99 period error ms)
+        self._ticks_since_figures = FIGURES_EVERY_TICKS
+        self.control_thread_id: int | None = None  # native id of the control tick, for its scheduling
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> None:
         """Repairs the datasets, starts the writers and connects the rig."""
-        self.open_writers()
-        self.connect()
+        self.state = State.STARTING
+        try:
+            self.open_writers()
+            self.connect()
+        except BaseException:
+            self.state = State.DISCONNECTED
+            raise
 
     def open_writers(self) -> None:
         # Importing lerobot (torch, datasets) takes seconds of GIL; do it before the tick runs,
@@ -193,7 +198,7 @@ class Session:
     def start_loop(self) -> None:
         # The tick, the CAN listener and the serial poll are short; a shorter GIL switch interval
         # (default 5 ms) lets them run on time while the writer thread encodes.
-        sys.setswitchinterval(0.001)
+        sys.setswitchinterval(self.config.timing.switch_interval_s)
         self._stop.clear()
         self._thread = threading.Thread(target=self._loop, name="control-tick", daemon=True)
         self._thread.start()
@@ -205,11 +210,18 @@ class Session:
             self._thread = None
 
     def close(self, *, save_in_progress: bool = True, wait_for_copies: bool = True) -> None:
-        """Ends the episode in progress, waits for saves and the standardized copies, disconnects."""
+        """Ends the episode in progress, waits for saves and the standardized copies, disconnects.
+
+        The loop keeps running while the copies are written: the follower holds under command and
+        the snapshots show the copies' progress; no new episode starts meanwhile."""
+        self._closing = True
         if self.state in (State.RECORDING,):
             self.command("save" if save_in_progress else "discard")
             self._wait_for(lambda: self.state != State.RECORDING, 5.0)
         self._wait_for(lambda: self._saves_in_flight == 0 and self._episode is None, 60.0)
+        if wait_for_copies and self.copier is not None and self._thread is not None:
+            self.copier.request_sync()
+            self._wait_for(lambda: not self.copier.busy or not self.copier.alive, None)
         self.stop_loop()
         self._drain_outcomes()
         if self.recorder is not None:
@@ -223,10 +235,10 @@ class Session:
         self.rig.disconnect()
         self.state = State.DISCONNECTED
 
-    def _wait_for(self, predicate, timeout: float) -> bool:
-        deadline = time.monotonic() + timeout
+    def _wait_for(self, predicate, timeout: float | None) -> bool:
+        deadline = None if timeout is None else time.monotonic() + timeout
         while not predicate():
-            if time.monotonic() > deadline:
+            if deadline is not None and time.monotonic() > deadline:
                 return False
             if self._thread is None:
                 self._drain_outcomes()
@@ -240,8 +252,11 @@ class Session:
         if name == "estop":
             # The stop frame goes out now, from the caller's thread; the tick applies the state
             # change and sends no further motion command once the flag is set.
+            requested = time.monotonic()
             self._estop_requested.set()
-            self._send_estop()
+            sent = self._send_estop()
+            self.events.append("estop", "emergency stop requested", {
+                "requested_monotonic": requested, "sent_monotonic": time.monotonic() if sent else None})
             return
         self._commands.put((name, kwargs))
 
@@ -250,6 +265,7 @@ class Session:
             raise ValueError("the task description must not be empty")
         with self._lock:
             self.config = _replace_task(self.config, task.strip())
+        self._say(f"task for the next episodes: {task.strip()}")
 
     def on_saved(self, callback) -> None:
         self._on_saved_callbacks.append(callback)
@@ -266,6 +282,7 @@ class Session:
         return phase + period * max(1, int((now - phase) // period) + 1)
 
     def _loop(self) -> None:
+        self.control_thread_id = threading.get_native_id()
         period = self.config.period_s
         next_deadline = self._first_deadline(period)
         last_tick = None
@@ -295,6 +312,12 @@ class Session:
 
     def tick(self, now: float, period_error_s: float = 0.0, overran: bool = False) -> None:
         """One control tick. Public so tests can drive the session with a fake clock."""
+        try:
+            self._control(now, period_error_s, overran)
+        finally:
+            self._published = self._build_snapshot(now)
+
+    def _control(self, now: float, period_error_s: float, overran: bool) -> None:
         cfg = self.config
         self._drain_outcomes()
         self._apply_copier_events()
@@ -415,6 +438,8 @@ class Session:
                 if self.state in (State.ENGAGING, State.TELEOP, State.SAVING):
                     self.state = State.IDLE
                     self._say("disengaged: the follower holds its pose")
+            elif name == "start" and self._closing:
+                self._say("shutting down: no new episode is started")
             elif name == "start":
                 if self.state in (State.TELEOP, State.SAVING):
                     self._begin_episode(now)
@@ -456,6 +481,7 @@ class Session:
         self._timing = EpisodeTiming(self.config.period_s)
         self._episode = EpisodeRecord(number=len(self.episodes) + 1, started_at=now)
         self.episodes.append(self._episode)
+        self._episodes_changed = True
         self.recorder.begin(self.config.task)
         self.state = State.RECORDING
         self._say(f"recording episode {self._episode.number}")
@@ -471,6 +497,7 @@ class Session:
         self.recorder.end(save=save, reason=reason, timing=timing)
         self._pending_records.append(record)
         self._episode = None
+        self._episodes_changed = True
         self._timing = None
         self.state = State.SAVING if save else State.TELEOP
         self._say(f"episode {record.number}: {'saving' if save else reason}")
@@ -478,19 +505,24 @@ class Session:
     def _abort_episode(self, message: str) -> None:
         log.warning(message)
         self._abort_unacknowledged = True
+        record = None
         if self._episode is not None:
             record = self._episode
             self._end_episode(save=False, reason=message)
             record.state = "aborted"
-        self._say(message)
+        self._say(message, kind="episode" if record else "message",
+                  data=record.view().to_wire() if record else None)
 
-    def _send_estop(self) -> None:
+    def _send_estop(self) -> bool:
+        """True once the stop frame is on the bus."""
         try:
             if self.rig.follower is not None:
                 self.rig.follower.emergency_stop()
+                return True
         except Exception as exc:  # noqa: BLE001 - the state still becomes e-stop
             log.exception("sending the emergency stop failed")
             self._say(f"emergency stop frame could not be sent: {exc}")
+        return False
 
     def _enter_estop(self) -> None:
         """Tick thread: the in-progress episode is discarded (its end is not a demonstration)."""
@@ -528,6 +560,7 @@ class Session:
                 outcome: EpisodeOutcome = self._outcomes.get_nowait()
             except queue.Empty:
                 return
+            self._episodes_changed = True
             self._saves_in_flight = max(0, self._saves_in_flight - 1)
             record = self._pending_records.popleft() if self._pending_records else None
             if self.state == State.SAVING and self._saves_in_flight == 0:
@@ -541,7 +574,8 @@ class Session:
                 record.save_latency_s = outcome.save_latency_s
                 self.saved_count += 1
                 self._say(f"episode {record.number} saved as index {outcome.episode_index} "
-                          f"({outcome.length} frames, {outcome.save_latency_s:.2f} s)")
+                          f"({outcome.length} frames, {outcome.save_latency_s:.2f} s)",
+                          kind="episode", data=record.view().to_wire())
                 self._write_timing(outcome)
                 if self.copier is not None:
                     self.copier.request_sync()
@@ -550,7 +584,8 @@ class Session:
             elif outcome.kind == "failed":
                 record.state = "failed"
                 record.message = outcome.message
-                self._say(f"episode {record.number} could not be saved: {outcome.message}")
+                self._say(f"episode {record.number} could not be saved: {outcome.message}",
+                          kind="episode", data=record.view().to_wire())
             elif record.state != "aborted":
                 record.state = "discarded"
 
@@ -560,6 +595,8 @@ class Session:
         if self.copier is None:
             return
         events = self.copier.poll()
+        if events:
+            self._episodes_changed = True  # progress, copies done: the pending count may change
         if sync or any(event[0] == "done" for event in events):
             by_index = {r.episode_index: r for r in self.episodes if r.episode_index is not None}
             for episode_index, kept, _total in self.copier.completed:
@@ -581,9 +618,14 @@ class Session:
     def _to_realtime_ns(self, monotonic_s: float) -> int:
         return int(monotonic_s * 1e9) + self._realtime_offset_ns
 
-    def _say(self, message: str) -> None:
+    def _say(self, message: str, *, kind: str = "message", data: dict | None = None) -> None:
         log.info(message)
         self.messages.append(message)
+        self.events.append(kind, message, data)
+
+    def set_devices(self, rows: tuple[DeviceRow, ...]) -> None:
+        """The rig's health rows, from whoever reads the drivers' counters (at a low rate)."""
+        self._devices = tuple(rows)
 
     @property
     def isr_pending(self) -> int:
@@ -600,33 +642,67 @@ class Session:
                 and self.state not in (State.RECORDING, State.SAVING))
 
     def snapshot(self) -> Snapshot:
+        """The newest snapshot the tick published; built now when the loop does not run."""
+        published = self._published
+        if published is not None and self._thread is not None:
+            return published
+        with self._snapshot_lock:
+            return self._build_snapshot(self.clock())
+
+    def _build_snapshot(self, now: float) -> Snapshot:
+        """A frozen view: only values and tuples, so readers on other threads never see it change.
+        Costs a few tens of microseconds; the parts that change rarely are rebuilt on change."""
+        if self._episodes_changed:
+            self._episodes_changed = False
+            current = self._episode
+            self._episode_views = tuple(r.view() for r in self.episodes if r is not current)
+            self._isr_pending = self.isr_pending
+        episodes = self._episode_views
+        current = self._episode
+        if current is not None:
+            episodes = episodes + (current.view(),)
+        self._ticks_since_figures += 1
+        if self._ticks_since_figures >= FIGURES_EVERY_TICKS:
+            self._ticks_since_figures = 0
+            periods, errors = list(self._recent_periods), list(self._recent_errors)
+            self._loop_figures = ((1.0 / float(np.mean(periods))) if periods else 0.0,
+                                  float(np.percentile(np.abs(errors), 99) * 1e3) if errors else 0.0)
+        devices, state = self._devices, self.state.value
+        if self._alerts_from != (devices, state):
+            self._alerts_from = (devices, state)
+            self._alerts = rig_alerts(devices, state)
         leader, follower = self._leader, self._follower
-        now = self.clock()
-        periods = list(self._recent_periods)
-        errors = list(self._recent_errors)
         progress = self.copier.progress if self.copier is not None else None
+        mapped = None if leader is None else self.mapping.follower_joints(leader.joints_rad)
         return Snapshot(
-            state=self.state.value,
+            state=state,
             task=self.config.task,
-            episode_elapsed_s=(now - self._episode.started_at) if self._episode is not None else 0.0,
-            leader_joints=None if leader is None else np.asarray(leader.joints_rad),
-            leader_gripper=None if leader is None else leader.gripper,
+            episode_number=None if current is None else current.number,
+            episode_elapsed_s=(now - current.started_at) if current is not None else 0.0,
+            leader_joints=None if leader is None else tuple(np.asarray(leader.joints_rad, dtype=float).tolist()),
+            leader_gripper=None if leader is None else float(leader.gripper),
+            leader_mapped_joints=None if mapped is None else tuple(mapped.tolist()),
+            leader_mapped_gripper=None if leader is None else self.mapping.follower_gripper(leader.gripper),
             leader_age_s=None if leader is None else now - leader.t_monotonic,
-            follower_joints=None if follower is None else np.asarray(follower.joints_rad),
-            follower_gripper=None if follower is None else follower.gripper_m,
+            follower_joints=None if follower is None else tuple(np.asarray(follower.joints_rad, dtype=float).tolist()),
+            follower_gripper=None if follower is None else float(follower.gripper_m),
             follower_age_s=None if follower is None else follower.feedback_age_s,
-            command_joints=None if self.last_command is None else self.last_command.copy(),
+            command_joints=None if self.last_command is None else tuple(self.last_command.tolist()),
             command_gripper=self.last_command_gripper,
-            loop_hz=(1.0 / float(np.mean(periods))) if periods else 0.0,
-            period_error_p99_ms=float(np.percentile(np.abs(errors), 99) * 1e3) if errors else 0.0,
+            loop_hz=self._loop_figures[0],
+            period_error_p99_ms=self._loop_figures[1],
             overruns=self._overruns_total,
             saved_episodes=self.saved_count,
-            isr_pending=self.isr_pending,
+            isr_pending=self._isr_pending,
             isr_progress=None if progress is None else (progress.episode_index, progress.frames_done,
                                                         progress.frames_total),
-            episodes=list(self.episodes),
-            messages=list(self.messages),
-            ready=self.ready,
+            episodes=episodes,
+            messages=tuple(self.messages)[-12:],
+            devices=devices,
+            alerts=self._alerts,
+            ready=(current is None and self._saves_in_flight == 0 and self._isr_pending == 0
+                   and self.state not in (State.RECORDING, State.SAVING)),
+            last_event_seq=self.events.last_seq,
         )
 
 

@@ -333,6 +333,11 @@ class AliciaD:
         self._thread = None
         self._close_port()
 
+    def io_thread_ids(self) -> dict[str, int]:
+        """Native id of the poll thread, for the application's scheduling."""
+        thread = self._thread
+        return {"leader-poll": thread.native_id} if thread is not None and thread.native_id else {}
+
     @property
     def info(self) -> LeaderInfo:
         if self._info is None:

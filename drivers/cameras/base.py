@@ -208,6 +208,11 @@ class Camera:
                 self._streaming = False
                 self._cond.notify_all()
 
+    def io_thread_ids(self) -> dict[str, int]:
+        """Native id of the capture thread, for the application's scheduling."""
+        thread = self._thread
+        return {f"camera-{self.name}": thread.native_id} if thread is not None and thread.native_id else {}
+
     def __enter__(self) -> Camera:
         self.connect()
         return self

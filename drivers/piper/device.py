@@ -235,8 +235,11 @@ class PiperListener(can.Listener):
 
     def __init__(self, owner: "Piper") -> None:
         self._owner = owner
+        self.thread_id: int | None = None
 
     def on_message_received(self, msg: can.Message) -> None:
+        # The Notifier's thread calls this: its id lets the application schedule that thread.
+        self.thread_id = threading.get_native_id()
         self._owner._on_frame(msg)
 
     def on_error(self, exc: Exception) -> None:
@@ -489,6 +492,11 @@ class Piper:
             notifier.stop(timeout=1.0)
         if bus is not None:
             bus.shutdown()
+
+    def io_thread_ids(self) -> dict[str, int]:
+        """Native ids of the threads receiving this arm's frames (known once a frame arrived)."""
+        tid = self.listener.thread_id if self._notifier is not None else None
+        return {"can-receive": tid} if tid is not None else {}
 
     def __enter__(self) -> "Piper":
         self.connect()
