@@ -42,34 +42,58 @@ def _config_from(args) -> "object":
     return with_overrides(config, root=getattr(args, "root", None), name=getattr(args, "name", None))
 
 
+def _with_socket(config, socket: str | None):
+    if not socket:
+        return config
+    from dataclasses import replace
+
+    return replace(config, daemon=replace(config.daemon, socket_path=Path(socket).expanduser().resolve()))
+
+
 def _cmd_record(args) -> int:
     if not args.headless:
-        print("error: `record` runs the headless daemon; pass --headless", file=sys.stderr)
+        print("error: `record` runs the headless daemon; pass --headless (the TUI is `isr-teleop tui`)",
+              file=sys.stderr)
         return 2
     from app.daemon import run_daemon
 
-    config = _config_from(args)
-    if args.socket:
-        from dataclasses import replace
-
-        config = replace(config, daemon=replace(config.daemon, socket_path=Path(args.socket)))
-    return run_daemon(config, episodes=args.episodes)
+    config = _with_socket(_config_from(args), args.socket)
+    return run_daemon(config, episodes=args.episodes, launched_by=args.launched_by)
 
 
 def _cmd_ctl(args) -> int:
+    from app.commands import COMMANDS
     from app.control import ControlError, send_command
 
-    if args.socket:
-        path = Path(args.socket)
-    else:
-        path = load_config(args.config).daemon.socket_path
+    path = Path(args.socket) if args.socket else load_config(args.config).daemon.socket_path
+    spec = COMMANDS[args.command]
+    request = {a.name: getattr(args, a.name) for a in spec.args if getattr(args, a.name, None) is not None}
     try:
-        reply = send_command(path, args.command)
+        if args.command == "subscribe":
+            return _ctl_subscribe(path, request, args.count)
+        reply = send_command(path, args.command, **request)
     except ControlError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     print(json.dumps(reply, indent=2))
     return 0 if reply.get("ok") else 1
+
+
+def _ctl_subscribe(path: Path, request: dict, count: int | None) -> int:
+    """Prints the stream as JSON lines until Ctrl-C or ``count`` lines."""
+    from app.control import connect, encode
+
+    with connect(path, 5.0) as sock:
+        sock.settimeout(None)
+        sock.sendall(encode({"cmd": "subscribe", **request}))
+        printed = 0
+        for line in sock.makefile("rb"):
+            sys.stdout.write(line.decode())
+            sys.stdout.flush()
+            printed += 1
+            if count is not None and printed >= count:
+                break
+    return 0
 
 
 def _cmd_replay(args) -> int:
@@ -83,7 +107,11 @@ def _cmd_replay(args) -> int:
 def _cmd_tui(args) -> int:
     from app.tui.app import run_tui
 
-    return run_tui(_config_from(args))
+    if args.attach:
+        socket_path = Path(args.socket) if args.socket else load_config(args.config).daemon.socket_path
+        return run_tui(socket_path=socket_path, attach=True)
+    config = _with_socket(_config_from(args), args.socket)
+    return run_tui(socket_path=config.daemon.socket_path, attach=False, config=config, config_path=args.config)
 
 
 def _cmd_demo(args) -> int:
@@ -224,14 +252,10 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--headless", action="store_true", help="run without UI, controlled by button and socket")
     rec.add_argument("--episodes", type=int, default=None, help="exit after K saved episodes")
     rec.add_argument("--socket", default=None, help="control socket path (overrides [daemon].socket_path)")
+    rec.add_argument("--launched-by", default="cli", choices=("cli", "tui"), help=argparse.SUPPRESS)
     rec.set_defaults(func=_cmd_record)
 
-    ctl = sub.add_parser("ctl", help="send a command to a running daemon")
-    ctl.add_argument("command", choices=("start", "save", "discard", "estop", "status", "reset", "engage",
-                                         "disengage"))
-    ctl.add_argument("--config", type=Path, default=None)
-    ctl.add_argument("--socket", default=None)
-    ctl.set_defaults(func=_cmd_ctl)
+    _add_ctl(sub)
 
     rep = sub.add_parser("replay", help="drive the follower through a recorded episode's actions")
     rep.add_argument("--root", required=True, help="dataset root")
@@ -242,8 +266,13 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--dry-run", action="store_true", help="check and print without moving")
     rep.set_defaults(func=_cmd_replay)
 
-    tui = sub.add_parser("tui", help="record episodes from the operator's terminal UI")
+    tui = sub.add_parser("tui", help="record episodes from the operator's terminal UI",
+                         description="The operator's screen, a client of the recording daemon: starts the daemon "
+                                     "(unless one listens on the socket already) and attaches to it.")
     add_common(tui)
+    tui.add_argument("--socket", default=None, help="control socket path (overrides [daemon].socket_path)")
+    tui.add_argument("--attach", action="store_true",
+                     help="only attach to a running daemon (e.g. under systemd); quitting leaves it running")
     tui.set_defaults(func=_cmd_tui)
 
     demo = sub.add_parser("demo", help="record three simulated episodes and print what was written")
@@ -284,6 +313,33 @@ def build_parser() -> argparse.ArgumentParser:
     rpt.add_argument("--dp-mm", type=float, default=5.0, help="Douglas-Peucker tolerance (default 5 mm)")
     rpt.set_defaults(func=_cmd_report)
     return parser
+
+
+def _add_ctl(sub) -> None:
+    """`isr-teleop ctl <command>`: one sub-command per entry of the daemon's command table."""
+    from app.commands import COMMANDS
+
+    ctl = sub.add_parser("ctl", help="send a command to a running daemon",
+                         description="Send one command to the recording daemon and print its JSON reply.")
+    ctl.add_argument("--config", type=Path, default=None, help="config naming the socket (default: config/sim.toml)")
+    ctl.add_argument("--socket", default=None, help="control socket path (overrides the config's)")
+    ctl.set_defaults(func=_cmd_ctl)
+    commands = ctl.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for spec in COMMANDS.values():
+        p = commands.add_parser(spec.name, help=spec.help, description=spec.help)
+        for arg in spec.args:
+            if arg.required:
+                p.add_argument(arg.name, type=arg.kind, choices=arg.choices, help=arg.help)
+            elif arg.choices is not None and arg.kind is str:
+                p.add_argument(arg.name, nargs="?", default=None, choices=arg.choices, help=arg.help)
+            else:
+                p.add_argument(f"--{arg.name.replace('_', '-')}", dest=arg.name, type=arg.kind, default=None,
+                               help=f"{arg.help} (default {arg.default})")
+        if spec.name == "subscribe":
+            p.add_argument("--count", type=int, default=None, help="stop after this many lines")
+        # Global options are accepted after the command too.
+        p.add_argument("--config", type=Path, default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+        p.add_argument("--socket", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
 
 
 def main(argv: list[str] | None = None) -> int:

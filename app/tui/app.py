@@ -1,10 +1,15 @@
 """`isr-teleop tui`: the operator's screen while collecting demonstrations.
 
-It drives the same :class:`app.session.Session` as the headless daemon: keys become session
-commands, and a 10 Hz timer reads ``session.snapshot()`` (cheap) into small widgets. Everything
-slow — opening the session (the lerobot import, connecting the rig), the ISR preview, closing
-(waiting for the standardized copies) — runs in worker threads, so the event loop never blocks and
-the control tick keeps its deadlines.
+The screen is a client of the recording daemon (:mod:`app.daemon`), the only process that owns the
+rig: it subscribes to the daemon's snapshot stream over the control socket, draws it at 10 Hz, and
+turns keys into commands. Nothing here can stall the 30 Hz loop — the ISR preview is computed in a
+process of its own from the standardized copy on disk — and killing the screen, or closing its
+terminal, leaves the recording running; a screen started again attaches to it.
+
+By default it starts the daemon (its own process group, its log in the dataset directory) unless
+one is already listening on the socket; quitting stops a daemon the TUI started, after asking while
+an episode is being recorded or standardized copies are pending. ``--attach`` only attaches, and
+quitting leaves the daemon running.
 """
 
 from __future__ import annotations
@@ -12,9 +17,11 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import signal
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 
@@ -25,12 +32,14 @@ from textual.containers import Horizontal, Vertical
 from textual.screen import ModalScreen, Screen
 from textual.widgets import Button, Footer, Header, Input, Label, ProgressBar, Static
 
+from app.client import DaemonClient, NotConnectedError
 from app.tui.preview import IsrPreview, load_preview
 from app.tui.widgets import (
     AlertBar,
     CopyProgress,
     EpisodeTable,
     IsrPreviewPanel,
+    JointLimits,
     JointPanel,
     MessageLog,
     RigStatus,
@@ -40,24 +49,43 @@ from app.tui.widgets import (
     episode_rows,
     format_duration,
     joint_rows,
-    rig_alerts,
-    rig_rows,
 )
 
 log = logging.getLogger(__name__)
 
-SNAPSHOT_INTERVAL_S = 0.1  # the screen follows the session at 10 Hz
-RIG_INTERVAL_S = 0.5  # device counters change slowly; reading them costs locks on driver threads
+SNAPSHOT_INTERVAL_S = 0.1  # the screen follows the daemon at 10 Hz
+MESSAGE_KINDS = ("message", "episode", "alert", "estop", "failed")
 
 PreviewLoader = Callable[[int], IsrPreview]
 
 
-def preview_loader_for(config) -> PreviewLoader:
-    def load(episode_index: int) -> IsrPreview:
-        return load_preview(config.raw_dir, config.isr_dir, episode_index, isr=config.isr,
-                            gripper_max_m=config.gripper.stroke_max_m)
+class ProcessPreviewLoader:
+    """Computes previews in a process of its own (spawned once, kept for the next episode): reading
+    two datasets and summarizing an episode is CPU work this screen's process does not do."""
 
-    return load
+    def __init__(self, raw_dir: str, isr_dir: str, gripper_max_m: float):
+        self.raw_dir, self.isr_dir, self.gripper_max_m = raw_dir, isr_dir, gripper_max_m
+        self._pool = None
+
+    def __call__(self, episode_index: int) -> IsrPreview:
+        if self._pool is None:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                                             initializer=_lower_priority)
+        return self._pool.submit(load_preview, self.raw_dir, self.isr_dir, episode_index,
+                                 gripper_max_m=self.gripper_max_m).result()
+
+    def shutdown(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
+
+
+def _lower_priority() -> None:
+    with contextlib.suppress(OSError):
+        os.nice(5)
 
 
 # ------------------------------------------------------------------ dialogs
@@ -118,7 +146,7 @@ class QuitDialog(Dialog):
         with Vertical(id="dialog", classes="dialog"):
             if self.recording:
                 yield Label("An episode is being recorded.", classes="dialog-title")
-                yield Static("Quitting ends it. The standardized copies are finished before the program exits.",
+                yield Static("Quitting ends it and stops the recording daemon, after it has written the standardized copies.",
                              classes="dialog-note")
                 with Horizontal(classes="dialog-buttons"):
                     yield Button("Save it and quit (s)", id="save", variant="primary")
@@ -128,7 +156,7 @@ class QuitDialog(Dialog):
                 copies = "copy is" if self.pending == 1 else "copies are"
                 yield Label(f"{self.pending or 'A'} standardized {copies} still being written.",
                             classes="dialog-title")
-                yield Static("Quit now and the program waits for them before it exits.", classes="dialog-note")
+                yield Static("Quit now and the recording daemon writes them before it exits.", classes="dialog-note")
                 with Horizontal(classes="dialog-buttons"):
                     yield Button("Quit when they are written (y)", id="wait", variant="primary")
                     yield Button("Stay (Esc)", id="stay")
@@ -149,7 +177,7 @@ class QuitDialog(Dialog):
 
 # ------------------------------------------------------------------ screens
 class StartupErrorScreen(Screen):
-    """The session could not open: what failed and what to try, instead of a traceback."""
+    """The daemon could not start the session: what failed and what to try, instead of a traceback."""
 
     BINDINGS = [Binding("q,escape", "app.quit_now", "Quit")]
 
@@ -161,14 +189,14 @@ class StartupErrorScreen(Screen):
     def compose(self) -> ComposeResult:
         yield Header(show_clock=False)
         with Vertical(id="startup-error"):
-            yield Label("The recording session could not start", classes="dialog-title")
+            yield Label("The recording daemon could not start the session", classes="dialog-title")
             yield Static(self.error_message, id="startup-message")
             yield Static(self.hint, classes="dialog-note")
         yield Footer()
 
 
 class ClosingScreen(Screen):
-    """Shown while the session closes: the episode in progress ends, the copies are written."""
+    """Shown while the daemon shuts down: the episode in progress ends, the copies are written."""
 
     def compose(self) -> ComposeResult:
         yield Header(show_clock=False)
@@ -179,20 +207,19 @@ class ClosingScreen(Screen):
         yield Footer()
 
     def on_mount(self) -> None:
-        self.set_interval(0.5, self.follow)
+        self.set_interval(0.3, self.follow)
 
     def follow(self) -> None:
-        try:
-            snapshot = self.app.session.snapshot()
-        except Exception:  # noqa: BLE001 - the session is being torn down
+        snapshot = self.app.client.snapshot
+        if snapshot is None:
             return
         pending = snapshot.isr_pending
-        last = snapshot.messages[-1] if snapshot.messages else ""
+        last = self.app.message_lines[-1] if self.app.message_lines else ""
         self.query_one("#closing-detail", Static).update(
             f"{pending} standardized cop{'y' if pending == 1 else 'ies'} pending\n{last}")
 
     def failed(self, message: str) -> None:
-        self.query_one("#closing-title", Label).update("Closing the session failed")
+        self.query_one("#closing-title", Label).update("Stopping the recording daemon failed")
         self.query_one("#closing-detail", Static).update(f"{message}\nPress q to leave.")
         self.query_one("#closing-bar").display = False
 
@@ -214,8 +241,7 @@ class MainScreen(Screen):
 
     def __init__(self):
         super().__init__()
-        self._rig_rows: tuple = ()
-        self._view_problem: str | None = None  # the screen's own trouble reading the session, if any
+        self._view_problem: str | None = None  # the screen's own trouble drawing the snapshot, if any
         self._preview_requested: int | None = None
         self.last_snapshot = None
 
@@ -248,56 +274,43 @@ class MainScreen(Screen):
 
     def on_mount(self) -> None:
         self.query_one(CopyProgress).hide()
-        self.refresh_rig()
         self.refresh_view()
-        self.set_interval(RIG_INTERVAL_S, self.refresh_rig)
         self.set_interval(SNAPSHOT_INTERVAL_S, self.refresh_view)
 
-    # -------------------------------------------------------------- following the session
-    @property
-    def session(self):
-        return self.app.session
-
-    def refresh_rig(self) -> None:
-        if self.app.phase != "running":
-            return
-        try:
-            self._rig_rows = rig_rows(self.session.rig, self.session.config)
-        except Exception as exc:  # noqa: BLE001 - a driver mid-reconnect must not take the screen down
-            log.exception("reading the rig status")
-            self._rig_rows = ()
-            self._view_problem = f"rig status unavailable: {type(exc).__name__}: {exc}"
-            return
-        self._view_problem = None
-        self.query_one(RigStatus).rows = self._rig_rows
-
+    # -------------------------------------------------------------- following the daemon
     def refresh_view(self) -> None:
-        phase = self.app.phase
-        if phase != "running":
-            banner = self.query_one(StateBanner)
-            banner.state = phase
-            banner.timer = ""
-            return
+        app = self.app
         try:
-            snapshot = self.session.snapshot()
-            self._show(snapshot)
+            app.follow_daemon()
+            phase = app.phase
+            snapshot = app.client.snapshot
+            banner = self.query_one(StateBanner)
+            if snapshot is None or phase in ("connecting", "failed"):
+                banner.state = phase
+                banner.timer = ""
+                self.query_one(AlertBar).alerts = app.connection_alerts()
+                self.query_one(MessageLog).lines = tuple(app.message_lines)[-MessageLog.max_lines:]
+                return
+            self._show(snapshot, phase)
         except Exception as exc:  # noqa: BLE001 - said on screen; a timer that raises would end the app
-            log.exception("showing the session snapshot")
-            self.query_one(AlertBar).alerts = (f"session status unavailable: {type(exc).__name__}: {exc}",)
+            log.exception("showing the daemon's snapshot")
+            self.query_one(AlertBar).alerts = (f"cannot show the session: {type(exc).__name__}: {exc}",)
 
-    def _show(self, snapshot) -> None:
+    def _show(self, snapshot, phase: str) -> None:
         self.last_snapshot = snapshot
         banner = self.query_one(StateBanner)
-        banner.state = snapshot.state
+        banner.state = "lost" if phase == "lost" else snapshot.state
         recording = snapshot.state == "recording"
-        number = snapshot.episodes[-1].number if recording and snapshot.episodes else None
-        banner.timer = f"episode {number}  {format_duration(snapshot.episode_elapsed_s)}" if recording else ""
+        banner.timer = (f"episode {snapshot.episode_number}  {format_duration(snapshot.episode_elapsed_s)}"
+                        if recording and snapshot.episode_number is not None else "")
         self.query_one(SessionFigures).view = SessionFiguresView(
             task=snapshot.task, loop_hz=round(snapshot.loop_hz, 1),
             period_error_p99_ms=round(snapshot.period_error_p99_ms, 1), overruns=snapshot.overruns,
             saved_episodes=snapshot.saved_episodes, isr_pending=snapshot.isr_pending)
-        config = self.session.config
-        self.query_one(JointPanel).rows = joint_rows(snapshot, self.session.mapping, config.safety, config.gripper)
+        self.query_one(RigStatus).rows = snapshot.devices
+        limits = self.app.limits
+        if limits is not None:
+            self.query_one(JointPanel).rows = joint_rows(snapshot, limits)
         self.query_one(EpisodeTable).rows = episode_rows(snapshot)
         progress = self.query_one(CopyProgress)
         if snapshot.isr_progress is not None:
@@ -305,15 +318,14 @@ class MainScreen(Screen):
             progress.show(episode_index, done, total, snapshot.isr_pending)
         else:
             progress.hide()
-        self.query_one(MessageLog).lines = tuple(snapshot.messages[-MessageLog.max_lines:])
-        alerts = rig_alerts(self._rig_rows, snapshot.state)
-        self.query_one(AlertBar).alerts = alerts + ((self._view_problem,) if self._view_problem else ())
+        self.query_one(MessageLog).lines = tuple(self.app.message_lines)[-MessageLog.max_lines:]
+        self.query_one(AlertBar).alerts = self.app.connection_alerts() + snapshot.alerts
         self._request_preview(snapshot)
 
     def _request_preview(self, snapshot) -> None:
         written = [r.episode_index for r in snapshot.episodes
                    if r.state == "saved" and r.isr_frames is not None and r.episode_index is not None]
-        if written and max(written) != self._preview_requested:
+        if written and max(written) != self._preview_requested and self.app.preview_available:
             self._preview_requested = max(written)
             self.query_one(IsrPreviewPanel).show_message(
                 f"reading episode {self._preview_requested} from both datasets…")
@@ -326,65 +338,52 @@ class MainScreen(Screen):
         self.query_one(IsrPreviewPanel).show_message(f"preview of episode {episode_index} failed: {message}")
 
     # -------------------------------------------------------------- keys
-    def _session_state(self) -> str:
-        return self.last_snapshot.state if self.last_snapshot is not None else self.app.phase
-
-    def _session_running(self) -> bool:
-        if self.app.phase != "running":
-            self.notify(f"the session is not running ({self.app.phase})", severity="warning")
-            return False
-        return True
+    def _state(self) -> str | None:
+        snapshot = self.app.client.snapshot
+        return None if snapshot is None else snapshot.state
 
     def action_toggle_recording(self) -> None:
-        if self._session_running():
-            self.session.command("toggle")
+        self.app.send("toggle")
 
     def action_save(self) -> None:
-        if self._session_running():
-            self.session.command("save")
+        self.app.send("save")
 
     def action_rerecord(self) -> None:
         """LeRobot's ←: drop the episode being recorded and record it again."""
-        if not self._session_running():
-            return
-        if self._session_state() != "recording":
+        if self._state() != "recording":
             self.notify("not recording: nothing to discard (space starts an episode)", severity="warning")
             return
-        self.session.command("discard")
-        self.session.command("start")
+        if self.app.send("discard"):
+            self.app.send("start")
 
     def action_engage(self) -> None:
-        if not self._session_running():
-            return
-        state = self._session_state()
+        state = self._state()
         if state == "idle":
-            self.session.command("engage")
+            self.app.send("engage")
         elif state == "estop":
             self.notify("emergency stop is active: press r to reset first", severity="warning")
+        elif state is not None:
+            self.app.send("disengage")
         else:
-            self.session.command("disengage")
+            self.app.send("engage")  # says why it cannot
 
     def action_reset(self) -> None:
-        if self._session_running():
-            self.session.command("reset")
+        self.app.send("reset")
 
     def action_edit_task(self) -> None:
-        if not self._session_running():
+        snapshot = self.app.client.snapshot
+        if snapshot is None or not self.app.client.connected:
+            self.notify("not connected to the recording daemon", severity="error")
             return
 
         def apply(task: str | None) -> None:
-            if task is None:
-                return
-            try:
-                self.session.set_task(task)
-            except ValueError as exc:
-                self.notify(str(exc), severity="error")
+            if task is not None:
+                self.app.send("set_task", task=task)
 
-        self.app.push_screen(TaskDialog(self.session.config.task, self._session_state() == "recording"), apply)
+        self.app.push_screen(TaskDialog(snapshot.task, snapshot.state == "recording"), apply)
 
     def action_reconnect_cameras(self) -> None:
-        if self._session_running():
-            self.app.reconnect_cameras()
+        self.app.send("reconnect_cameras", notify_reply=True)
 
     def action_screenshot(self) -> None:
         self.app.save_operator_screenshot()
@@ -395,7 +394,7 @@ class MainScreen(Screen):
 
 # ------------------------------------------------------------------ the application
 class TeleopApp(App[int]):
-    """The operator's screen. ``session`` is a :class:`Session` or any object with its interface."""
+    """The operator's screen, attached to a daemon through ``client`` (a :class:`DaemonClient`)."""
 
     CSS_PATH = "tui.tcss"
     TITLE = "isr-teleop"
@@ -407,149 +406,237 @@ class TeleopApp(App[int]):
         Binding("x", "estop", "E-STOP", show=False),
     ]
 
-    def __init__(self, session, *, preview_loader: PreviewLoader | None = None,
-                 screenshot_dir: Path | None = None, sub_title: str | None = None):
+    def __init__(self, client: DaemonClient, *, daemon=None, detach_on_quit: bool = False,
+                 preview_loader: PreviewLoader | None = None, screenshot_dir: Path | None = None,
+                 sub_title: str | None = None):
         super().__init__()
-        self.session = session
-        config = session.config
-        self.preview_loader = preview_loader or preview_loader_for(config)
-        self.screenshot_dir = screenshot_dir or (config.dataset.root / config.dataset.name / "screenshots")
-        self.sub_title = sub_title if sub_title is not None else (
-            f"{config.dataset.name} · {'simulated rig' if config.simulated else 'real rig'} · "
-            f"{config.dataset.root / config.dataset.name}")
-        self.phase = "connecting"  # connecting | running | failed | closing
-        self._opened = threading.Event()
-        self._start_failed = False
-        self._close_failed = False
+        self.client = client
+        self.daemon = daemon  # a DaemonProcess this screen started, or None
+        self.detach_on_quit = detach_on_quit
+        self._preview_loader = preview_loader
+        self._screenshot_dir = screenshot_dir
+        self._sub_title = sub_title
+        self.failure: str | None = None
+        self.closing = False
+        self._shutdown_sent = False
+        self.message_lines: deque[str] = deque(maxlen=50)
         self.main_screen = MainScreen()
+        self._error_screen_shown = False
         _start_resource_tracker()
 
     def on_mount(self) -> None:
+        if self._sub_title is not None:
+            self.sub_title = self._sub_title
         self.push_screen(self.main_screen)
-        self.open_session()
 
-    # -------------------------------------------------------------- workers
-    @work(thread=True, exit_on_error=False, group="session")
-    def open_session(self) -> None:
+    # -------------------------------------------------------------- what the daemon says
+    @property
+    def hello(self) -> dict | None:
+        return self.client.hello
+
+    @property
+    def limits(self) -> JointLimits | None:
+        hello = self.hello
+        return None if hello is None or "limits" not in hello else JointLimits.from_hello(hello["limits"])
+
+    @property
+    def stops_daemon_on_quit(self) -> bool:
+        if self.detach_on_quit:
+            return False
+        return self.daemon is not None or (self.hello or {}).get("launched_by") == "tui"
+
+    @property
+    def phase(self) -> str:
+        """connecting | running | lost (connection dropped, reconnecting) | failed | closing"""
+        if self.closing:
+            return "closing"
+        if self.failure is not None:
+            return "failed"
+        client, snapshot = self.client, self.client.snapshot
+        if client.status == "connecting" or snapshot is None:
+            return "connecting"
+        if client.status != "connected":
+            return "lost"
+        if snapshot.state == "starting":
+            return "connecting"
+        if snapshot.state == "failed":
+            return "failed"
+        return "running"
+
+    def follow_daemon(self) -> None:
+        """Takes the new events and watches the daemon process; runs on the refresh timer."""
+        if self.hello is not None and self._sub_title is None:
+            self._sub_title = _describe(self.hello, attached=self.daemon is None)
+            self.sub_title = self._sub_title
+        for event in self.client.pop_events():
+            if event.kind in MESSAGE_KINDS:
+                self.message_lines.append(event.text)
+            if event.kind == "failed" and self.failure is None:
+                self.failure = event.data.get("reason") or event.text
+        if self.closing:
+            self._follow_shutdown()
+            return
+        if self.daemon is not None and self.failure is None and self.daemon.poll() is not None:
+            self.failure = f"daemon failed: {self.daemon.failure_reason()}"
+        if self.failure is not None and not self._error_screen_shown:
+            self._error_screen_shown = True
+            hint = ("Check that the leader's USB cable and the follower's CAN adapter are plugged in and powered, "
+                    "that the config names the right serial port, CAN channel and camera serials, and that no "
+                    "other program holds them."
+                    + (f" The daemon's log: {self.daemon.log_path}." if self.daemon is not None else "")
+                    + " Press q to quit.")
+            self.push_screen(StartupErrorScreen(self.failure, hint))
+
+    def connection_alerts(self) -> tuple[str, ...]:
+        phase = self.phase
+        if phase == "lost":
+            return (f"connection to the recording daemon lost ({self.client.last_error}); reconnecting… "
+                    "The recording goes on in the daemon: the leader's button still starts and saves episodes.",)
+        if phase == "connecting" and self.client.status != "connected":
+            return (f"connecting to the recording daemon… ({self.client.last_error or self.client.path})",)
+        return ()
+
+    # -------------------------------------------------------------- commands
+    def send(self, cmd: str, *, notify_reply: bool = False, **args) -> bool:
+        """Sends a command; says on screen when it could not be sent or the daemon refused it."""
         try:
-            self.session.open()
-            self.session.start_loop()
-        except Exception as exc:  # noqa: BLE001 - shown on the error screen, never as a traceback
-            log.exception("opening the session")
-            self.call_from_thread(self._startup_failed, exc)
-        else:
-            self.call_from_thread(setattr, self, "phase", "running")
-        finally:
-            self._opened.set()
+            future = self.client.send(cmd, **args)
+        except NotConnectedError as exc:
+            self.notify(f"{cmd}: {exc}", severity="error")
+            return False
+        future.add_done_callback(lambda f: self._on_app_thread(self._show_reply, cmd, f, notify_reply))
+        return True
 
-    def _startup_failed(self, exc: BaseException) -> None:
-        self.phase = "failed"
-        self._start_failed = True
-        message = f"{type(exc).__name__}: {exc}"
-        hint = ("Check that the leader's USB cable and the follower's CAN adapter are plugged in and powered, "
-                "that the config names the right serial port, CAN channel and camera serials, and that no "
-                "other program holds them. The log file has the details. Press q to quit.")
-        self.push_screen(StartupErrorScreen(message, hint))
+    def _on_app_thread(self, function, *args) -> None:
+        if threading.get_ident() == self._thread_id:
+            function(*args)
+        else:
+            with contextlib.suppress(RuntimeError):  # the app is shutting down
+                self.call_from_thread(function, *args)
+
+    def _show_reply(self, cmd: str, future, notify_reply: bool) -> None:
+        try:
+            reply = future.result()
+        except Exception as exc:  # noqa: BLE001 - the connection closed before the reply
+            self.notify(f"{cmd}: no reply ({exc})", severity="warning")
+            return
+        if not reply.get("ok"):
+            self.notify(f"{cmd}: {reply.get('error', 'refused')}", severity="error")
+        elif notify_reply:
+            cameras = reply.get("cameras")
+            self.notify(reply.get("message") or (f"reconnecting {', '.join(cameras)}" if cameras else "done"))
+
+    def action_estop(self) -> None:
+        # The daemon sends the stop frame from its socket thread as soon as the line arrives.
+        try:
+            self.client.send("estop")
+        except NotConnectedError as exc:
+            log.error("emergency stop not sent: %s", exc)
+            self.notify(f"EMERGENCY STOP NOT SENT: {exc} — use the arm's own stop", severity="error",
+                        timeout=10)
+
+    # -------------------------------------------------------------- the ISR preview
+    @property
+    def preview_available(self) -> bool:
+        return self._preview_loader is not None or self.hello is not None
+
+    def _loader(self) -> PreviewLoader:
+        if self._preview_loader is None:
+            hello = self.hello
+            self._preview_loader = ProcessPreviewLoader(hello["dataset"]["raw"], hello["dataset"]["isr"],
+                                                        float(hello["limits"]["gripper_max_m"]))
+        return self._preview_loader
 
     @work(thread=True, exclusive=True, exit_on_error=False, group="preview")
     def load_preview(self, episode_index: int) -> None:
         try:
-            preview = self.preview_loader(episode_index)
+            preview = self._loader()(episode_index)
         except Exception as exc:  # noqa: BLE001
             log.exception("computing the ISR preview of episode %d", episode_index)
             self.call_from_thread(self.main_screen.show_preview_error, episode_index, f"{type(exc).__name__}: {exc}")
         else:
             self.call_from_thread(self.main_screen.show_preview, preview)
 
-    @work(thread=True, exclusive=True, exit_on_error=False, group="cameras")
-    def reconnect_cameras(self) -> None:
-        """Re-opens every camera whose stream ended (unplugged), e.g. after its cable is plugged back."""
-        cameras = getattr(self.session.rig, "cameras", {}) or {}
-        ended = [name for name, camera in cameras.items() if camera.stats().status == "unplugged"]
-        if not ended:
-            self.call_from_thread(self.notify, "every camera is streaming: nothing to reconnect")
-            return
-        for name in ended:
-            try:
-                cameras[name].connect()
-            except Exception as exc:  # noqa: BLE001 - still unplugged: say so, try again later
-                log.warning("reconnecting camera %r: %s", name, exc)
-                self.call_from_thread(self.notify, f"camera {name!r} did not reconnect: {exc}", severity="error")
-            else:
-                self.call_from_thread(self.notify, f"camera {name!r} reconnected")
-
-    @work(thread=True, exit_on_error=False, group="session")
-    def close_session(self, save_in_progress: bool, screen: ClosingScreen) -> None:
-        self._opened.wait()
-        try:
-            self.session.close(save_in_progress=save_in_progress, wait_for_copies=True)
-        except Exception as exc:  # noqa: BLE001
-            log.exception("closing the session")
-            self.call_from_thread(screen.failed, f"{type(exc).__name__}: {exc}")
-            self.call_from_thread(self._allow_leaving)
-            return
-        code = 1 if self._start_failed else 0
-        self.call_from_thread(self.exit, code, code)
-
-    def _allow_leaving(self) -> None:
-        self._close_failed = True
-        self.bind("q", "quit_now", description="Quit")
-
-    # -------------------------------------------------------------- actions
-
-    def action_estop(self) -> None:
-        # Sent even before the session runs: Session.command("estop") sends the stop frame itself.
-        try:
-            self.session.command("estop")
-        except Exception as exc:  # noqa: BLE001
-            log.exception("emergency stop")
-            self.notify(f"emergency stop failed: {exc}", severity="error")
-
+    # -------------------------------------------------------------- quitting
     async def action_quit(self) -> None:
         """Textual's own ctrl+q: quit the same careful way as q."""
         self.request_quit()
 
     def request_quit(self) -> None:
-        """q / Esc: confirm while recording or while copies are due, then close the session."""
-        if self.phase == "closing":
+        """q / Esc. Detaching leaves the daemon running; stopping a daemon this screen started asks
+        first while an episode is recorded or copies are pending."""
+        if self.closing:
             return
-        snapshot = None
-        if self.phase == "running":
-            try:
-                snapshot = self.session.snapshot()
-            except Exception:  # noqa: BLE001 - quit anyway
-                log.exception("reading the session snapshot")
-        if snapshot is not None and snapshot.state == "recording":
+        snapshot = self.client.snapshot
+        if self.phase == "failed" or not self.stops_daemon_on_quit:
+            self.leave(1 if self.phase == "failed" else 0)
+        elif not self.client.connected or snapshot is None:
+            self.begin_shutdown("save")
+        elif snapshot.state == "recording":
             self.push_screen(QuitDialog(recording=True, pending=snapshot.isr_pending), self._quit_answer)
-        elif snapshot is not None and (snapshot.isr_pending or snapshot.state == "saving" or not snapshot.ready):
+        elif snapshot.isr_pending or snapshot.state == "saving" or not snapshot.ready:
             self.push_screen(QuitDialog(recording=False, pending=snapshot.isr_pending), self._quit_answer)
         else:
-            self.begin_shutdown(save_in_progress=False)
+            self.begin_shutdown("save")
 
     def _quit_answer(self, choice: str | None) -> None:
         if choice is not None:
-            self.begin_shutdown(save_in_progress=choice == "save")
+            self.begin_shutdown("discard" if choice == "discard" else "save")
 
-    def begin_shutdown(self, *, save_in_progress: bool) -> None:
-        if self.phase == "closing":
+    def begin_shutdown(self, mode: str) -> None:
+        """Asks the daemon to end the episode in progress (save | discard), finish the copies and exit;
+        without a connection, a daemon this screen started gets SIGTERM (which saves, as configured)."""
+        if self.closing:
             return
-        self.phase = "closing"
-        screen = ClosingScreen()
-        self.push_screen(screen)
-        self.close_session(save_in_progress, screen)
+        self.closing = True
+        self.closing_screen = ClosingScreen()
+        self.push_screen(self.closing_screen)
+        try:
+            self.client.send("shutdown", mode=mode)
+            self._shutdown_sent = True
+        except NotConnectedError:
+            if self.daemon is not None and self.daemon.poll() is None:
+                self.daemon.proc.send_signal(signal.SIGTERM)
+                self._shutdown_sent = True
+            else:
+                self.closing_screen.failed("not connected to the recording daemon")
+                self.bind("q", "quit_now", description="Quit")
+
+    def _follow_shutdown(self) -> None:
+        if not self._shutdown_sent:
+            return
+        if self.daemon is not None:
+            code = self.daemon.poll()
+            if code is not None:
+                self.leave(0 if code == 0 else 1)
+        elif self.client.status != "connected":
+            self.leave(0)  # the daemon closed its socket: it has exited
+
+    def leave(self, code: int) -> None:
+        if isinstance(self._preview_loader, ProcessPreviewLoader):
+            self._preview_loader.shutdown()
+        self.exit(code, code)
 
     def action_quit_now(self) -> None:
-        """From the start-up error screen, or after closing failed."""
-        if self._close_failed:
-            self.exit(1, 1)
-        else:
-            self.begin_shutdown(save_in_progress=False)
+        """From the start-up error screen, or after stopping the daemon failed."""
+        self.leave(1 if self.failure is not None or self.closing else 0)
+
+    @property
+    def screenshot_dir(self) -> Path:
+        if self._screenshot_dir is not None:
+            return self._screenshot_dir
+        hello = self.hello or {}
+        dataset = hello.get("dataset")
+        if dataset:
+            return Path(dataset["root"]) / dataset["name"] / "screenshots"
+        return Path.cwd() / "screenshots"
 
     def save_operator_screenshot(self) -> Path | None:
         try:
-            self.screenshot_dir.mkdir(parents=True, exist_ok=True)
+            directory = self.screenshot_dir
+            directory.mkdir(parents=True, exist_ok=True)
             name = time.strftime("tui-%Y%m%d-%H%M%S.svg")
-            path = Path(self.save_screenshot(filename=name, path=str(self.screenshot_dir)))
+            path = Path(self.save_screenshot(filename=name, path=str(directory)))
         except OSError as exc:
             self.notify(f"could not save the screenshot: {exc}", severity="error")
             return None
@@ -557,23 +644,30 @@ class TeleopApp(App[int]):
         return path
 
 
+def _describe(hello: dict, *, attached: bool) -> str:
+    dataset = hello.get("dataset") or {}
+    rig = "simulated rig" if hello.get("simulated") else "real rig"
+    how = "attached" if attached else "daemon started here"
+    return f"{dataset.get('name', '?')} · {rig} · {Path(dataset.get('root', '.')) / dataset.get('name', '')} · {how}"
+
+
 def _start_resource_tracker() -> None:
-    """multiprocessing's resource tracker (used by the standardized-copy worker's queues) is spawned
-    with the process's stderr descriptor; while Textual runs, sys.stderr is a capture object without
-    one and the spawn fails. Started now, it is reused later."""
+    """multiprocessing's resource tracker (used by the preview process's queues) is spawned with the
+    process's stderr descriptor; while Textual runs, sys.stderr is a capture object without one and
+    the spawn fails. Started now, it is reused later."""
     from multiprocessing import resource_tracker
 
     try:
         resource_tracker.ensure_running()
-    except Exception:  # noqa: BLE001 - the session reports it if it really cannot start its worker
+    except Exception:  # noqa: BLE001 - the preview says so if it really cannot start its process
         log.exception("starting multiprocessing's resource tracker")
 
 
 # ------------------------------------------------------------------ running it from the command line
 @contextlib.contextmanager
 def terminal_kept_for_textual(log_path: Path):
-    """Sends the process's logging, C-library output (FFmpeg) and child processes' stderr to a file,
-    while Textual keeps drawing on the terminal: anything else writing to fd 2 would tear the screen."""
+    """Sends the process's logging, C-library output and child processes' stderr to a file, while
+    Textual keeps drawing on the terminal: anything else writing to fd 2 would tear the screen."""
     log_path.parent.mkdir(parents=True, exist_ok=True)
     log_file = open(log_path, "a", buffering=1, encoding="utf-8")
     root = logging.getLogger()
@@ -603,18 +697,41 @@ def terminal_kept_for_textual(log_path: Path):
         log_file.close()
 
 
-def run_tui(config) -> int:
-    """`isr-teleop tui`: opens the session on the configured rig and runs the operator's screen."""
-    from app.session import Session
+def run_tui(*, socket_path: Path, attach: bool, config=None, config_path: Path | None = None) -> int:
+    """`isr-teleop tui`: attaches to the daemon on ``socket_path``, starting one with ``config`` first
+    unless ``attach`` is set or a daemon already listens there."""
+    from app.control import socket_is_live
+    from app.daemon_process import DaemonProcess, daemon_command
 
-    log_path = config.dataset.root / config.dataset.name / "isr-teleop-tui.log"
+    daemon = None
+    if attach:
+        log_path = _state_dir() / "isr-teleop-tui.log"
+    else:
+        dataset_dir = config.dataset.root / config.dataset.name
+        log_path = dataset_dir / "isr-teleop-tui.log"
+        if not socket_is_live(socket_path):
+            command = daemon_command(config_path=config_path, root=config.dataset.root, name=config.dataset.name,
+                                     socket_path=socket_path, launched_by="tui")
+            daemon = DaemonProcess(command, socket_path=socket_path,
+                                   log_path=dataset_dir / "isr-teleop-daemon.log").start()
+    client = DaemonClient(socket_path).start()
     try:
-        session = Session(config)
-    except Exception as exc:  # noqa: BLE001 - e.g. an invalid feature set
-        print(f"error: cannot create the recording session: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
-    with terminal_kept_for_textual(log_path):
-        app = TeleopApp(session)
-        app.run()
+        with terminal_kept_for_textual(log_path):
+            app = TeleopApp(client, daemon=daemon, detach_on_quit=attach)
+            app.run()
+    finally:
+        client.close()
+    code = app.return_code or 0
+    if app.failure is not None:
+        print(f"the recording daemon failed: {app.failure}"
+              + (f" (its log: {daemon.log_path})" if daemon is not None else ""), file=sys.stderr)
+    elif not app.closing:
+        print(f"detached: the recording daemon keeps running at {socket_path} "
+              f"(`isr-teleop ctl shutdown --socket {socket_path}` stops it)")
     print(f"log: {log_path}")
-    return app.return_code or 0
+    return code
+
+
+def _state_dir() -> Path:
+    base = os.environ.get("XDG_STATE_HOME") or os.path.join(os.path.expanduser("~"), ".local", "state")
+    return Path(base) / "isr-teleop"

@@ -3,12 +3,16 @@
 The TUI shows it after each save: the end-effector speed of the raw frames over their capture
 time with the kept frames marked on it (so one sees ISR thin out pauses and slow stretches), and
 the ``isr.metrics.summarize`` figures of all raw frames ("before") and of the kept ones ("after").
-Reading and summarizing take a fraction of a second, so the TUI runs this in a worker thread.
+Reading and summarizing take a fraction of a second of CPU, so the TUI runs this in a process of
+its own: only the paths travel there and the small result back. Everything it needs is on disk —
+the ISR parameters come from the copy's own ``meta/isr.json`` — so it works for any daemon the TUI
+attaches to, whatever config that daemon was started with.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from dataclasses import fields as dataclass_fields
 from pathlib import Path
 
 import numpy as np
@@ -101,7 +105,14 @@ def _capture_times_s(columns: dict, length: int, fps: int) -> np.ndarray:
     return np.arange(length, dtype=np.float64) / fps
 
 
-def load_preview(raw_dir: str | Path, isr_dir: str | Path, episode_index: int, *, isr: ISRSettings,
+def params_from_meta(meta: dict) -> ISRParams:
+    """The ISR parameters an episode's copy was written with (its entry of ``meta/isr.json``)."""
+    stored = meta.get("params") or {}
+    known = {f.name for f in dataclass_fields(ISRParams)}
+    return ISRParams(**{k: v for k, v in stored.items() if k in known})
+
+
+def load_preview(raw_dir: str | Path, isr_dir: str | Path, episode_index: int, *,
                  gripper_max_m: float) -> IsrPreview:
     """Reads episode ``episode_index`` from both datasets (its standardized copy must be finished)."""
     from app.standardize import read_episode, read_isr_meta
@@ -114,4 +125,4 @@ def load_preview(raw_dir: str | Path, isr_dir: str | Path, episode_index: int, *
     kept = np.asarray(copy.columns[SOURCE_FRAME_INDEX_KEY]).reshape(-1)
     meta = read_isr_meta(isr_dir)["episodes"].get(str(episode_index), {})
     return build_preview(episode_index, positions, _capture_times_s(raw.columns, raw.length, raw.fps), kept,
-                         gripper, params=isr_params(isr), fps=raw.fps, meta=meta)
+                         gripper, params=params_from_meta(meta), fps=raw.fps, meta=meta)

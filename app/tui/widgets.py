@@ -18,6 +18,7 @@ from textual.reactive import reactive
 from textual.widgets import ProgressBar, Static
 from textual_plotext import PlotextPlot
 
+from app.snapshot import DeviceRow
 from app.tui.preview import IsrPreview
 
 STATE_LABELS = {
@@ -30,7 +31,9 @@ STATE_LABELS = {
     "saving": "SAVING",
     "estop": "E-STOP",
     "closing": "CLOSING",
-    "failed": "START-UP FAILED",
+    "failed": "DAEMON FAILED",
+    "starting": "STARTING…",
+    "lost": "CONNECTION LOST",
 }
 
 # Share of a joint's range: closer to a limit than this is shown as a warning / as an error.
@@ -42,14 +45,6 @@ def format_duration(seconds: float) -> str:
     seconds = max(0.0, float(seconds))
     minutes, rest = divmod(seconds, 60.0)
     return f"{int(minutes):02d}:{rest:04.1f}"
-
-
-def format_age(seconds: float | None) -> str:
-    if seconds is None or not math.isfinite(seconds):
-        return "none yet"
-    if seconds < 1.0:
-        return f"{seconds * 1e3:.0f} ms"
-    return f"{seconds:.1f} s"
 
 
 def format_ratio(value: float | None) -> str:
@@ -111,18 +106,6 @@ class SessionFigures(Static):
 
 
 # ------------------------------------------------------------------ rig status
-@dataclass(frozen=True)
-class DeviceRow:
-    name: str
-    health: str  # ok | warn | fault
-    status: str
-    rate: str
-    age: str
-    errors: str
-    identity: str
-    problem: str = ""  # the driver's own words for what is wrong (last error, stale reason)
-
-
 HEALTH_STYLES = {"ok": "green", "warn": "yellow", "fault": "bold red"}
 
 
@@ -390,117 +373,36 @@ class AlertBar(Static):
 
 
 # ------------------------------------------------------------------ views from the session
-JOINT_FEEDBACK_ID = 0x2A5  # the follower's first joint-feedback frame: its rate is the feedback rate
+@dataclass(frozen=True)
+class JointLimits:
+    """The follower's joint and gripper limits, as the daemon's hello reports them."""
+
+    joint_min_rad: tuple[float, ...]
+    joint_max_rad: tuple[float, ...]
+    gripper_min_m: float
+    gripper_max_m: float
+
+    @classmethod
+    def from_hello(cls, limits: dict) -> "JointLimits":
+        return cls(tuple(limits["joint_min_rad"]), tuple(limits["joint_max_rad"]), float(limits["gripper_min_m"]),
+                   float(limits["gripper_max_m"]))
 
 
-def _nonzero(counters: dict[str, int]) -> str:
-    shown = [f"{name} {value}" for name, value in counters.items() if value]
-    return ", ".join(shown) if shown else "none"
-
-
-def leader_row(leader) -> DeviceRow:
-    if leader is None:
-        return DeviceRow("leader", "fault", "not connected", "", "", "", "")
-    stats = leader.stats()
-    try:
-        info = leader.info
-        identity = f"{info.serial or 'no serial'} · fw {info.firmware or '?'} {info.protocol}"
-    except Exception:  # noqa: BLE001 - no version read yet
-        identity = "—"
-    if not stats.connected:
-        health, status = "fault", "disconnected"
-    elif stats.stale:
-        health, status = "fault", "stale"
-    else:
-        health, status = "ok", "connected"
-    errors = _nonzero({"timeouts": stats.timeouts, "resyncs": stats.resyncs,
-                       "rejected": stats.rejected_implausible, "port errors": stats.port_errors,
-                       "reconnects": stats.reconnects})
-    return DeviceRow("leader", health, status, f"{stats.achieved_hz:.0f} Hz", format_age(stats.sample_age_s),
-                     errors, identity, stats.last_error or "")
-
-
-def follower_row(follower, channel: str) -> DeviceRow:
-    if follower is None:
-        return DeviceRow("follower", "fault", "not connected", "", "", "", "")
-    state = follower.state()
-    stats = follower.stats()
-    if not getattr(follower, "connected", True):
-        health, status = "fault", "disconnected"
-    elif state.stale:
-        health, status = "fault", "no feedback"
-    elif state.estopped:
-        health, status = "warn", "e-stopped"
-    else:
-        health, status = "ok", "connected"
-    errors = _nonzero({"malformed": stats.malformed_frames, "error frames": stats.error_frames,
-                       "send errors": stats.send_errors, "receive errors": stats.bus_receive_errors,
-                       "clamped": stats.clamped_commands, "refused": stats.refused_commands})
-    rate = state.rates_hz.get(JOINT_FEEDBACK_ID, 0.0)
-    return DeviceRow("follower", health, status, f"{rate:.0f} Hz", format_age(state.feedback_age_s), errors,
-                     f"fw {follower.firmware} · {channel}", state.stale_reason or stats.last_send_error or "")
-
-
-def camera_row(name: str, camera, settings) -> DeviceRow:
-    if camera is None:
-        return DeviceRow(f"camera {name}", "fault", "not connected", "", "", "", "")
-    stats = camera.stats()
-    health = {"streaming": "ok", "starting": "warn"}.get(stats.status, "fault")
-    errors = _nonzero({"dropped": stats.dropped})
-    identity = "—"
-    if settings is not None:
-        identity = settings.backend + (f" SN {settings.serial}" if settings.serial else
-                                       f" {settings.device}" if settings.device is not None else "")
-    return DeviceRow(f"camera {name}", health, stats.status, f"{stats.achieved_fps:.0f} fps",
-                     format_age(stats.latest_age_s), errors, identity, stats.last_error or "")
-
-
-def rig_rows(rig, config) -> tuple[DeviceRow, ...]:
-    rows = [leader_row(rig.leader), follower_row(rig.follower, config.follower.channel)]
-    for cam in config.cameras:
-        rows.append(camera_row(cam.name, rig.cameras.get(cam.name), cam))
-    return tuple(rows)
-
-
-def rig_alerts(rows: tuple[DeviceRow, ...], state: str) -> tuple[str, ...]:
-    """One line per fault, saying what happened and what to do."""
-    out = []
-    if state == "estop":
-        out.append("EMERGENCY STOP: the follower is stopped. Press r to reset, then e to engage.")
-    for row in rows:
-        if row.health != "fault" or row.status == "not connected":
-            continue
-        why = f" ({row.problem})" if row.problem else ""
-        if row.name == "leader":
-            out.append(f"leader {row.status}{why}, last sample {row.age} ago: the follower holds its pose — "
-                       "check the leader's USB cable and power.")
-        elif row.name == "follower":
-            out.append(f"follower: {row.status}{why}: recording aborts while feedback is lost — check the CAN "
-                       "cable and the arm's power; press r if it e-stopped.")
-        else:
-            out.append(f"{row.name} {row.status}{why}: recording aborts until it streams again — check its "
-                       "cable, then press c to reconnect it.")
-    return tuple(out)
-
-
-def joint_rows(snapshot, mapping, safety, gripper_settings) -> tuple[JointRow, ...]:
+def joint_rows(snapshot, limits: JointLimits) -> tuple[JointRow, ...]:
     def values(array, i):
         return None if array is None else round(float(array[i]), 4)
 
-    mapped = None
-    if snapshot.leader_joints is not None:
-        mapped = mapping.follower_joints(snapshot.leader_joints)
     rows = []
     for i in range(6):
-        rows.append(JointRow(f"J{i + 1}", safety.joint_min_rad[i], safety.joint_max_rad[i], values(mapped, i),
-                             values(snapshot.command_joints, i), values(snapshot.follower_joints, i)))
+        rows.append(JointRow(f"J{i + 1}", limits.joint_min_rad[i], limits.joint_max_rad[i],
+                             values(snapshot.leader_mapped_joints, i), values(snapshot.command_joints, i),
+                             values(snapshot.follower_joints, i)))
 
     def metres(value):
         return None if value is None else round(float(value), 5)
 
-    leader_gripper = None if snapshot.leader_gripper is None else mapping.follower_gripper(snapshot.leader_gripper)
-    rows.append(JointRow("gripper", gripper_settings.stroke_min_m, gripper_settings.stroke_max_m,
-                         metres(leader_gripper), metres(snapshot.command_gripper),
+    rows.append(JointRow("gripper", limits.gripper_min_m, limits.gripper_max_m,
+                         metres(snapshot.leader_mapped_gripper), metres(snapshot.command_gripper),
                          metres(snapshot.follower_gripper), warn_near_limits=False))
     return tuple(rows)
 
