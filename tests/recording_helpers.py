@@ -5,13 +5,20 @@ from __future__ import annotations
 
 import itertools
 import os
+import re
+import signal
+import subprocess
+import sys
+import threading
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from app.config import load_config, with_overrides
+from app.config import CONFIG_DIR, load_config, with_overrides
+
+REPO = Path(__file__).resolve().parents[1]
 
 _channels = itertools.count()
 
@@ -74,3 +81,74 @@ def video_stamps(dataset_dir: Path, episode_index: int, key: str) -> list[int]:
     start, end = video_window(row, key)
     path = video_file_path(dataset_dir, info, row, key)
     return [decode_frame_index(np.asarray(img)) for img in iter_video_frames(path, start, end, info["fps"])]
+
+
+def write_sim_config(path: Path, root: Path, channel: str) -> Path:
+    """config/sim.toml on its own CAN channel and socket, datasets under ``root``/crash, the
+    synthetic operator recording short episodes on its own (idle 1 s, 3x speed)."""
+    text = (CONFIG_DIR / "sim.toml").read_text()
+    replacements = {
+        r'^channel = .*$': f'channel = "{channel}"',
+        r'^idle_s = .*$': "idle_s = 1.0",
+        r'^time_scale = .*$': "time_scale = 3.0",
+        r'^engage_ramp_s = .*$': "engage_ramp_s = 0.5",
+        r'^root = .*$': f'root = "{root}"',
+        r'^name = "sim_demo".*$': 'name = "crash"',
+        r'^socket_path = .*$': f'socket_path = "{path.parent / (channel + ".sock")}"',
+    }
+    for pattern, value in replacements.items():
+        text, n = re.subn(pattern, value, text, count=1, flags=re.M)
+        assert n == 1, pattern
+    path.write_text(text)
+    return path
+
+
+class DaemonRun:
+    """The headless daemon as a child process in its own process group, its log followed live."""
+
+    def __init__(self, config_path: Path, *extra: str):
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "app.cli", "record", "--headless", "--config", str(config_path), *extra],
+            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+            start_new_session=True)
+        self.lines: list[str] = []
+        self._changed = threading.Condition()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self):
+        for line in self.proc.stdout:
+            with self._changed:
+                self.lines.append(line)
+                self._changed.notify_all()
+        with self._changed:
+            self._changed.notify_all()
+
+    def wait_for(self, pattern: str, timeout: float = 120.0) -> str:
+        regex = re.compile(pattern)
+        deadline = time.monotonic() + timeout
+        seen = 0
+        with self._changed:
+            while True:
+                for line in self.lines[seen:]:
+                    if regex.search(line):
+                        return line
+                seen = len(self.lines)
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or (self.proc.poll() is not None and not self._reader.is_alive()):
+                    raise AssertionError(f"no log line matching {pattern!r}:\n" + "".join(self.lines[-30:]))
+                self._changed.wait(min(remaining, 0.5))
+
+    def saved_indices(self) -> list[int]:
+        return [int(m.group(1)) for line in self.lines if (m := re.search(r"saved as index (\d+)", line))]
+
+    def kill(self):
+        os.killpg(self.proc.pid, signal.SIGKILL)
+        self.proc.wait(10)
+        self._reader.join(5)
+
+    def wait(self, timeout: float = 120.0) -> int:
+        code = self.proc.wait(timeout)
+        self._reader.join(5)
+        return code

@@ -15,8 +15,7 @@ from dataclasses import replace
 
 from app.control import send_command
 from app.daemon import Daemon
-from recording_helpers import load_lerobot, sim_config, wait_until
-from test_crash_recovery import REPO, DaemonRun, _write_config
+from recording_helpers import REPO, DaemonRun, load_lerobot, sim_config, wait_until, write_sim_config
 
 
 def _ctl(socket_path, command):
@@ -28,7 +27,7 @@ def _ctl(socket_path, command):
 
 def test_daemon_socket_ctl_and_sigterm_saves(tmp_path):
     root = tmp_path / "data"
-    config_path = _write_config(tmp_path / "rig.toml", root, f"daemon-can-{os.getpid()}")
+    config_path = write_sim_config(tmp_path / "rig.toml", root, f"daemon-can-{os.getpid()}")
     # Keep the synthetic operator still: only the control socket starts and stops episodes.
     text = re.sub(r"^idle_s = .*$", "idle_s = 1000.0", config_path.read_text(), flags=re.M)
     config_path.write_text(text)
@@ -72,28 +71,102 @@ def test_daemon_socket_ctl_and_sigterm_saves(tmp_path):
     assert load_lerobot(root / "crash" / "isr").meta.total_episodes == 2  # copies finished before exit
 
 
-def test_malformed_socket_requests_get_errors(tmp_path):
+def test_hostile_clients_do_not_disturb_a_recording(tmp_path):
+    """While an episode records: malformed requests, a 10 MB line, a subscriber that never reads and
+    a hundred connections at once. Each gets its error or its disconnect; the episode is saved whole
+    and the socket keeps serving."""
     import socket
 
+    config = sim_config(tmp_path)
+    daemon = Daemon(config)
+    daemon.server.max_pending_bytes = 256 * 1024  # the stuck reader is dropped within seconds
+    thread = threading.Thread(target=daemon.run, daemon=True)
+    thread.start()
+    path = config.daemon.socket_path
+    socks = []
+    try:
+        wait_until(lambda: daemon.session.state.value == "teleop", 90, what="engaged")
+        hello = send_command(path, "hello")
+        assert hello["protocol"] == 1 and hello["dataset"]["raw"] == str(config.raw_dir)
+        assert hello["scheduling"]["threads"], hello["scheduling"]
+        assert send_command(path, "start")["ok"]
+        wait_until(lambda: daemon.session.episodes and daemon.session.episodes[-1].frames >= 10, 20,
+                   what="recording")
+
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
+            sock.settimeout(5)
+            sock.connect(str(path))
+            sock.sendall(b'not json\n{"cmd": "fly"}\n[1,2]\n{"cmd": "set_task", "task": 3}\n')
+            reader = sock.makefile("rb")
+            replies = [json.loads(reader.readline()) for _ in range(4)]
+        assert all(not r["ok"] for r in replies)
+        assert "unknown command 'fly'" in replies[1]["error"]
+
+        stuck = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        stuck.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        stuck.connect(str(path))
+        stuck.sendall(b'{"cmd": "subscribe", "rate_hz": 30}\n')
+        socks.append(stuck)
+
+        big = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        big.connect(str(path))
+        socks.append(big)
+        threading.Thread(target=lambda: _send_quietly(big, b"y" * (10 * 1024 * 1024)), daemon=True).start()
+
+        for _ in range(100):
+            extra = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            extra.connect(str(path))
+            socks.append(extra)
+        wait_until(lambda: daemon.server.refused_clients > 0, 10, what="connections refused beyond the limit")
+        for extra in socks[2:]:
+            extra.close()
+        wait_until(lambda: daemon.server.dropped_clients >= 1, 60, what="the stuck subscriber dropped")
+
+        frames = daemon.session.episodes[-1].frames
+        wait_until(lambda: daemon.session.episodes[-1].frames >= frames + 30, 20, what="the recording going on")
+        assert send_command(path, "save")["ok"]
+        wait_until(lambda: daemon.session.episodes[-1].state == "saved", 30, what="the save")
+        assert send_command(path, "status")["saved_episodes"] == 1
+    finally:
+        for sock in socks:
+            sock.close()
+        daemon.request_stop("test")
+        thread.join(120)
+    assert not thread.is_alive()
+    record = daemon.session.episodes[-1]
+    assert record.state == "saved" and record.timing["ticks"] == record.frames
+
+
+def _send_quietly(sock, data: bytes) -> None:
+    try:
+        sock.sendall(data)
+    except OSError:
+        pass  # closed by the daemon, as intended
+
+
+def test_estop_over_the_socket_is_sent_before_the_reply(tmp_path):
     config = sim_config(tmp_path)
     daemon = Daemon(config)
     thread = threading.Thread(target=daemon.run, daemon=True)
     thread.start()
     try:
-        wait_until(lambda: config.daemon.socket_path.exists(), 60, what="socket")
-        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
-            sock.connect(str(config.daemon.socket_path))
-            sock.sendall(b"not json\n{\"cmd\": \"fly\"}\n[1,2]\n")
-            data = b""
-            while data.count(b"\n") < 3:
-                data += sock.recv(4096)
-        replies = [json.loads(line) for line in data.splitlines()]
-        assert all(not r["ok"] for r in replies)
-        assert "unknown command 'fly'" in replies[1]["error"]
+        wait_until(lambda: daemon.session.state.value == "teleop", 90, what="engaged")
+        from app.client import DaemonClient
+
+        client = DaemonClient(config.daemon.socket_path).start()
+        assert client.wait_until(lambda c: c.connected and c.snapshot is not None, 10)
+        client.pop_events()
+        reply = client.request("estop")
+        assert reply["ok"] and reply["accepted"] == "estop"
+        assert daemon.session.rig.follower.state().estopped or daemon.session.rig.follower.wait_for_state(
+            lambda s: s.estopped, 2.0)
+        assert client.wait_until(lambda c: c.snapshot.state == "estop", 5)
+        estops = [e for e in client.pop_events() if e.kind == "estop"]
+        assert estops and estops[0].data["sent_monotonic"] >= estops[0].data["requested_monotonic"]
+        client.close()
     finally:
         daemon.request_stop("test")
         thread.join(120)
-    assert not thread.is_alive()
 
 
 def test_sigterm_discards_when_configured(tmp_path):

@@ -1,0 +1,123 @@
+"""The TUI as an operator runs it: `isr-teleop tui` in a terminal starts the recording daemon and
+attaches. Killing the TUI (SIGKILL, and its terminal closing) while an episode records does not
+touch the recording: the episode goes on, the leader's button still starts and saves episodes, and
+a TUI started again attaches and shows them."""
+
+from __future__ import annotations
+
+import asyncio
+import fcntl
+import os
+import pty
+import signal
+import struct
+import subprocess
+import sys
+import termios
+import threading
+
+from app.client import DaemonClient
+from app.control import send_command, socket_is_live
+from app.tui.app import QuitDialog, TeleopApp
+from recording_helpers import REPO, load_lerobot, wait_until, write_sim_config
+
+
+class TuiInTerminal:
+    """`isr-teleop tui ARGS` on a pseudo-terminal of ``cols`` x ``rows``; its output is drained."""
+
+    def __init__(self, *args: str, cols: int = 150, rows: int = 46):
+        master, slave = pty.openpty()
+        fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", rows, cols, 0, 0))
+        env = dict(os.environ, TERM="xterm-256color", COLUMNS=str(cols), LINES=str(rows))
+        self.proc = subprocess.Popen([sys.executable, "-m", "app.cli", "tui", *args], cwd=REPO, stdin=slave,
+                                     stdout=slave, stderr=slave, env=env, start_new_session=True)
+        os.close(slave)
+        self.master = master
+        self.output = bytearray()
+        self._reader = threading.Thread(target=self._drain, daemon=True)
+        self._reader.start()
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                data = os.read(self.master, 65536)
+            except OSError:
+                return
+            if not data:
+                return
+            self.output += data
+
+    def kill_with_its_terminal(self) -> None:
+        os.killpg(self.proc.pid, signal.SIGKILL)
+        self.proc.wait(10)
+        os.close(self.master)
+
+
+def test_killing_the_tui_leaves_the_recording_running_and_a_new_tui_attaches(tmp_path):
+    root = tmp_path / "data"
+    config_path = write_sim_config(tmp_path / "rig.toml", root, f"tui-kill-{os.getpid()}")
+    socket_path = tmp_path / f"tui-kill-{os.getpid()}.sock"
+    tui = TuiInTerminal("--config", str(config_path))
+    daemon_pid = None
+    try:
+        wait_until(lambda: socket_path.exists() and socket_is_live(socket_path), 90, what="the daemon's socket")
+        daemon_pid = send_command(socket_path, "hello")["pid"]
+        assert daemon_pid != tui.proc.pid
+        # The synthetic operator presses the leader's button: wait for an episode in progress.
+        wait_until(lambda: send_command(socket_path, "status")["state"] == "recording", 60, what="recording")
+        status = send_command(socket_path, "status")
+        number, frames = status["episode_number"], status["episodes"][-1]["frames"]
+        tui.kill_with_its_terminal()
+
+        # The episode goes on and is saved by the operator's next press; later ones start and save.
+        def saved_episodes():
+            return send_command(socket_path, "status")["episodes"]
+
+        wait_until(lambda: any(e["number"] == number and e["state"] == "saved" and e["frames"] > frames
+                               for e in saved_episodes()), 60, what="the episode in progress saved")
+        wait_until(lambda: sum(e["state"] == "saved" for e in saved_episodes()) >= 2, 60,
+                   what="a further episode started and saved by the leader's button")
+        assert not any(e["state"] == "aborted" for e in saved_episodes())
+    finally:
+        if tui.proc.poll() is None:
+            tui.kill_with_its_terminal()
+
+    # A TUI started again attaches to the running daemon and shows its episodes; quitting it stops
+    # the daemon (it was started by a TUI), after saving the episode in progress.
+    client = DaemonClient(socket_path).start()
+    app = TeleopApp(client)
+
+    async def attach_show_and_quit() -> None:
+        async with app.run_test(size=(150, 46)) as pilot:
+            while app.phase != "running" or client.snapshot is None:
+                await pilot.pause(0.05)
+            assert client.hello["pid"] == daemon_pid and client.hello["launched_by"] == "tui"
+            await pilot.pause(0.3)
+            rows = app.main_screen.query_one("#episodes").rows
+            assert sum(r.state == "saved" for r in rows) >= 2
+            while client.snapshot.state != "recording":
+                await pilot.pause(0.05)
+            await pilot.press("q")
+            while not isinstance(app.screen, QuitDialog):
+                await pilot.pause(0.05)
+            await pilot.press("s")
+            while app.is_running:
+                await pilot.pause(0.1)
+
+    try:
+        asyncio.run(asyncio.wait_for(attach_show_and_quit(), 180))
+    finally:
+        client.close()
+    assert app.return_code == 0
+    wait_until(lambda: not _alive(daemon_pid), 30, what="the daemon to exit")
+    raw, isr = load_lerobot(root / "crash" / "raw"), load_lerobot(root / "crash" / "isr")
+    assert raw.meta.total_episodes >= 3 and isr.meta.total_episodes == raw.meta.total_episodes
+
+
+def _alive(pid: int) -> bool:
+    """Running (an exited daemon whose parent, the killed TUI, is gone may linger as a zombie)."""
+    try:
+        with open(f"/proc/{pid}/stat") as stat:
+            return stat.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
