@@ -15,9 +15,11 @@ from drivers.cameras import (
     CameraConfig,
     CameraError,
     FrameSource,
+    FrameSourceWithMetadata,
     OpenCVSource,
     RealSenseSource,
     RealSenseUnavailableError,
+    SourceFrame,
     make_source,
 )
 from sim_drivers.camera import decode_frame_index, stamp_frame_index
@@ -200,6 +202,62 @@ def test_frames_are_read_only_so_consumers_cannot_corrupt_each_other():
     camera.disconnect()
     with pytest.raises(ValueError):
         frame.image[0, 0, 0] = 1
+
+
+class MetadataSource(ScriptedSource):
+    """Frames with device metadata: frame numbers from `numbers`, a timestamp, optional depth."""
+
+    def __init__(self, numbers, *, depth_shape=None, end_with: BaseException | None = None) -> None:
+        super().__init__(len(numbers), fail_with=end_with)
+        self.numbers = list(numbers)
+        self.depth_shape = depth_shape
+        self.device_info = {"serial": "S1"}
+
+    def read_frame(self):
+        if self.produced >= self.count:
+            if self.fail_with is not None:
+                raise self.fail_with
+            return None
+        number = self.numbers[self.produced]
+        image = self.read()
+        depth = None if self.depth_shape is None else np.full(self.depth_shape, number, np.uint16)
+        return SourceFrame(image=image, frame_number=number, device_timestamp_ms=10.0 * number,
+                           timestamp_domain="hardware_clock", depth_mm=depth)
+
+
+def test_a_source_with_metadata_passes_frame_number_timestamp_and_depth_through():
+    source = MetadataSource([7, 8, 9], depth_shape=(H, W))
+    assert isinstance(source, FrameSourceWithMetadata) and not isinstance(ScriptedSource(1), FrameSourceWithMetadata)
+    with Camera(CameraConfig(name="cam", backend="sim"), source=source) as camera:
+        assert camera.wait_for_frame(after_index=2, timeout=5) is None
+        frame = camera.latest()
+        assert camera.device_info == {"serial": "S1"}
+    assert (frame.index, frame.device_frame_number, frame.device_timestamp_ms, frame.timestamp_domain) == (
+        2, 9, 90.0, "hardware_clock")
+    assert frame.depth_mm[0, 0] == 9 and not frame.depth_mm.flags.writeable
+    assert decode_frame_index(frame.image) == 2
+
+
+def test_frames_from_a_plain_source_carry_no_device_metadata():
+    with Camera(CameraConfig(name="cam", backend="sim"), source=ScriptedSource(1)) as camera:
+        frame = camera.wait_for_frame(timeout=5)
+        assert camera.device_info == {}
+    assert frame.device_frame_number is None and frame.device_timestamp_ms is None
+    assert frame.timestamp_domain is None and frame.depth_mm is None
+
+
+def test_a_depth_image_of_the_wrong_shape_ends_the_stream_with_a_reason():
+    with Camera(CameraConfig(name="cam", backend="sim"), source=MetadataSource([0], depth_shape=(H, W, 3))) as camera:
+        assert camera.wait_for_frame(timeout=5) is None
+        stats = camera.stats()
+    assert stats.status == "unplugged" and "depth" in stats.last_error and f"({H}, {W})" in stats.last_error
+
+
+def test_a_camera_error_from_the_source_is_the_reason_word_for_word():
+    source = MetadataSource([0, 1], end_with=CameraError("end of stream: recording x.db3 played to its end"))
+    with Camera(CameraConfig(name="cam", backend="sim"), source=source) as camera:
+        assert camera.wait_for_frame(after_index=1, timeout=5) is None
+        assert camera.stats().last_error == "end of stream: recording x.db3 played to its end"
 
 
 # ---------------------------------------------------------------------------------- make_source

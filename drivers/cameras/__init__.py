@@ -17,6 +17,8 @@ from drivers.cameras.base import (
     CameraFrame,
     CameraStats,
     FrameSource,
+    FrameSourceWithMetadata,
+    SourceFrame,
 )
 from drivers.cameras.opencv_source import OpenCVSource
 from drivers.cameras.realsense_source import RealSenseSource, RealSenseUnavailableError, list_realsense_serials
@@ -56,9 +58,11 @@ __all__ = [
     "CameraFrame",
     "CameraStats",
     "FrameSource",
+    "FrameSourceWithMetadata",
     "OpenCVSource",
     "RealSenseSource",
     "RealSenseUnavailableError",
+    "SourceFrame",
     "list_realsense_serials",
     "make_source",
 ]

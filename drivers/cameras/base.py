@@ -1,9 +1,12 @@
 """Camera interface: config, the FrameSource protocol, and a Camera owning one capture thread.
 
 A `FrameSource` is the device-specific part (OpenCV/V4L2, RealSense, the simulator): it opens,
-blocks in `read()` until the next frame and closes. `Camera` runs that source on its own thread,
-keeps only the newest frame with its capture time, and reports how the stream is doing. Consumers
-(the 30 Hz control tick) never block on a device: they take `latest()` or wait on `wait_for_frame()`.
+blocks in `read()` until the next frame and closes. A source that knows more about each frame (the
+device's own frame number and clock, a depth image) also offers `read_frame()`, which returns a
+`SourceFrame`; `Camera` prefers it and carries those fields on the `CameraFrame` it hands out.
+`Camera` runs that source on its own thread, keeps only the newest frame with its capture time, and
+reports how the stream is doing. Consumers (the 30 Hz control tick) never block on a device: they
+take `latest()` or wait on `wait_for_frame()`.
 """
 
 from __future__ import annotations
@@ -34,7 +37,15 @@ class CameraError(RuntimeError):
 @dataclass(frozen=True)
 class CameraConfig:
     """One camera. `device` is a V4L2 path, an index or a video file (opencv); `serial` selects a
-    RealSense by serial number (realsense; None = the only one plugged in)."""
+    RealSense by serial number (realsense; None = the only one plugged in).
+
+    RealSense only: `file` plays a librealsense recording (.bag / .db3) through the same pipeline a
+    plugged-in camera uses (with `serial` set, the recording's serial number must match it);
+    `depth` adds the depth stream, aligned to colour and delivered as `CameraFrame.depth_mm`;
+    `frame_timeout_s` is how long a started stream may deliver nothing before it counts as ended.
+    `pace_files`: a recording or video file plays at its recorded rate, as a camera would deliver
+    it; False plays it as fast as it is read, with no frame dropped (checks and tests).
+    """
 
     name: str
     backend: Backend
@@ -47,6 +58,12 @@ class CameraConfig:
     stale_after_s: float = 0.5
     #: Sliding window over which `achieved_fps` is measured (seconds).
     fps_window_s: float = 2.0
+    file: str | None = None
+    depth: bool = False
+    #: No frame within this long ends the stream (seconds; the first frame after connect gets
+    #: longer, see RealSenseSource.first_frame_timeout_s).
+    frame_timeout_s: float = 1.0
+    pace_files: bool = True
 
     def __post_init__(self) -> None:
         if not self.name:
@@ -63,13 +80,41 @@ class CameraConfig:
             raise ValueError(f"camera {self.name!r}: stale_after_s must be > 0 s, got {self.stale_after_s!r}")
         if not self.fps_window_s > 0:
             raise ValueError(f"camera {self.name!r}: fps_window_s must be > 0 s, got {self.fps_window_s!r}")
+        if not self.frame_timeout_s > 0:
+            raise ValueError(f"camera {self.name!r}: frame_timeout_s must be > 0 s, got {self.frame_timeout_s!r}")
+        if self.file is not None and (not isinstance(self.file, str) or not self.file):
+            raise ValueError(f"camera {self.name!r}: file must be a path to a .bag/.db3 recording, got {self.file!r}")
+        if self.file is not None and self.backend != "realsense":
+            raise ValueError(
+                f"camera {self.name!r}: file is a RealSense recording and needs backend 'realsense' "
+                f"(backend {self.backend!r}; an opencv video file goes in `device`)"
+            )
+        if self.depth and self.backend != "realsense":
+            raise ValueError(f"camera {self.name!r}: depth = true needs backend 'realsense', got {self.backend!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class SourceFrame:
+    """A frame with what its device says about it. `frame_number` is the device's own counter;
+    `device_timestamp_ms` its timestamp in `timestamp_domain` (for RealSense: "hardware_clock",
+    "system_time" or "global_time"); `depth_mm` an HxW uint16 depth image aligned to `image`, in
+    millimetres (0 = no depth). None wherever the source cannot tell."""
+
+    image: np.ndarray
+    frame_number: int | None = None
+    device_timestamp_ms: float | None = None
+    timestamp_domain: str | None = None
+    depth_mm: np.ndarray | None = None
 
 
 @runtime_checkable
 class FrameSource(Protocol):
     """What a camera backend implements. `read()` blocks until the next frame and returns it as an
-    HxWx3 uint8 RGB array; None means end of stream / unplugged. Sources that can tell may expose
-    `frames_skipped: int` (frames the device produced but this reader never received)."""
+    HxWx3 uint8 RGB array; None means end of stream / unplugged. A `CameraError` raised by `read()`
+    ends the stream with its message as the reason. Sources that can tell may expose
+    `frames_skipped: int` (frames the device produced but this reader never received) and
+    `frames_repeated: int` (frames the device delivered twice, not passed on), both counted from
+    `open()`, and `device_info: dict[str, str]` (serial number, model, firmware...)."""
 
     def open(self) -> float:
         """Start streaming; return the frame rate actually obtained (frames/s)."""
@@ -80,14 +125,29 @@ class FrameSource(Protocol):
     def close(self) -> None: ...
 
 
+@runtime_checkable
+class FrameSourceWithMetadata(FrameSource, Protocol):
+    """A `FrameSource` that can also return each frame with its device metadata. `Camera` calls
+    `read_frame()` instead of `read()` when a source has it; `read()` stays for other callers."""
+
+    def read_frame(self) -> SourceFrame | None: ...
+
+
 @dataclass(frozen=True, eq=False)
 class CameraFrame:
     """One captured frame. `image` is read-only RGB; `t_monotonic` is time.monotonic() right after the
-    source's read returned; `index` counts frames received by this Camera since connect(), from 0."""
+    source's read returned; `index` counts frames received by this Camera since connect(), from 0.
+    The rest comes from the device when its source can tell (see `SourceFrame`), else None:
+    `device_frame_number`, `device_timestamp_ms` in `timestamp_domain`, and `depth_mm` (read-only
+    HxW uint16 millimetres aligned to `image`, only with `CameraConfig.depth`)."""
 
     image: np.ndarray
     t_monotonic: float
     index: int
+    device_frame_number: int | None = None
+    device_timestamp_ms: float | None = None
+    timestamp_domain: str | None = None
+    depth_mm: np.ndarray | None = None
 
     def age_s(self, now: float | None = None) -> float:
         return (time.monotonic() if now is None else now) - self.t_monotonic
@@ -103,6 +163,8 @@ class CameraStats:
       `skipped_by_source` is what the device says it lost (RealSense frame-number gaps, the
       simulator's missed deadlines; 0 when the source cannot tell); `overwritten_unread` counts
       frames replaced by a newer one before any `latest()`/`wait_for_frame()` returned them.
+    - `repeated_by_source`: frames the device delivered again under a frame number already seen;
+      they are not passed on, so they are neither in `frames` nor in `dropped`.
     - `stale`: no frame newer than `stale_after_s` (also true before the first frame arrives).
     - `connected`: the capture thread is running and the source has not ended.
     - `last_error`: why the stream ended or failed, else None.
@@ -120,6 +182,7 @@ class CameraStats:
     latest_age_s: float | None = None
     fps_requested: float = 0.0
     fps_obtained: float = 0.0
+    repeated_by_source: int = 0
 
 
 class Camera:
@@ -163,6 +226,12 @@ class Camera:
     @property
     def fps_obtained(self) -> float:
         return self._fps_obtained
+
+    @property
+    def device_info(self) -> dict[str, str]:
+        """What the source says about its device (e.g. RealSense serial number, model, firmware,
+        USB type; the recording's path when playing a file); empty when it cannot tell."""
+        return dict(getattr(self._source, "device_info", None) or {})
 
     def connect(self) -> None:
         """Open the source and start the capture thread. Errors opening the device are raised here.
@@ -218,29 +287,43 @@ class Camera:
     # ------------------------------------------------------------------ capture thread
     def _capture_loop(self) -> None:
         source = self._source
+        read_frame = getattr(source, "read_frame", None)
         while not self._stop.is_set():
             try:
-                image = source.read()
+                frame = read_frame() if read_frame is not None else _plain_frame(source.read())
+            except CameraError as exc:  # the source's own words say what happened
+                self._end_stream(str(exc))
+                return
             except Exception as exc:  # an unplugged device must not take the process down
                 self._end_stream(f"{type(exc).__name__}: {exc}")
                 return
             t_capture = time.monotonic()
-            if image is None:
+            if frame is None:
                 if not self._stop.is_set():
                     self._end_stream("end of stream: the source returned no frame (unplugged?)")
                 return
-            image = np.asarray(image)
-            expected = (self.config.height, self.config.width, 3)
-            if image.shape != expected or image.dtype != np.uint8:
+            problem = self._check_shapes(frame)
+            if problem:
                 # Recording a stream whose frames change shape would corrupt the dataset's video.
-                self._end_stream(f"source returned a {image.dtype} array of shape {image.shape}, "
-                                 f"expected {expected} uint8")
+                self._end_stream(problem)
                 return
+            image = np.asarray(frame.image)
             image.flags.writeable = False  # shared with every consumer: nobody may draw on it
+            depth = None if frame.depth_mm is None else np.asarray(frame.depth_mm)
+            if depth is not None:
+                depth.flags.writeable = False
             with self._cond:
                 if not self._latest_was_read:
                     self._overwritten_unread += 1
-                self._latest = CameraFrame(image=image, t_monotonic=t_capture, index=self._frames)
+                self._latest = CameraFrame(
+                    image=image,
+                    t_monotonic=t_capture,
+                    index=self._frames,
+                    device_frame_number=frame.frame_number,
+                    device_timestamp_ms=frame.device_timestamp_ms,
+                    timestamp_domain=frame.timestamp_domain,
+                    depth_mm=depth,
+                )
                 self._latest_was_read = False
                 self._frames += 1
                 self._capture_times.append(t_capture)
@@ -248,6 +331,18 @@ class Camera:
                 while self._capture_times and self._capture_times[0] < horizon:
                     self._capture_times.popleft()
                 self._cond.notify_all()
+
+    def _check_shapes(self, frame: SourceFrame) -> str | None:
+        image = np.asarray(frame.image)
+        expected = (self.config.height, self.config.width, 3)
+        if image.shape != expected or image.dtype != np.uint8:
+            return f"source returned a {image.dtype} array of shape {image.shape}, expected {expected} uint8"
+        if frame.depth_mm is not None:
+            depth = np.asarray(frame.depth_mm)
+            if depth.shape != expected[:2] or depth.dtype != np.uint16:
+                return (f"source returned a {depth.dtype} depth image of shape {depth.shape}, "
+                        f"expected {expected[:2]} uint16")
+        return None
 
     def _end_stream(self, reason: str) -> None:
         with self._cond:
@@ -287,6 +382,7 @@ class Camera:
             age = None if self._latest is None else now - self._latest.t_monotonic
             stale = age is None or age > self.config.stale_after_s
             skipped = int(getattr(self._source, "frames_skipped", 0) or 0)
+            repeated = int(getattr(self._source, "frames_repeated", 0) or 0)
             if self._ended:
                 status = STATUS_UNPLUGGED
             elif not self._streaming:
@@ -308,4 +404,10 @@ class Camera:
                 latest_age_s=age,
                 fps_requested=float(self.config.fps),
                 fps_obtained=self._fps_obtained,
+                repeated_by_source=repeated,
             )
+
+
+def _plain_frame(image: np.ndarray | None) -> SourceFrame | None:
+    """A frame from a source that only returns pixels."""
+    return None if image is None else SourceFrame(image=image)
