@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import sys
 import threading
-import types
 
 import cv2
 import numpy as np
@@ -325,6 +324,7 @@ def test_opencv_backend_refuses_a_file_of_the_wrong_size(stamped_video):
 
 
 # ---------------------------------------------------------------------------------- RealSense
+# The backend itself is tested through librealsense in test_realsense.py.
 def test_realsense_without_pyrealsense2_says_how_to_install_it(monkeypatch):
     monkeypatch.setitem(sys.modules, "pyrealsense2", None)  # makes `import pyrealsense2` fail
     config = CameraConfig(name="wrist", backend="realsense", serial="123456789012")
@@ -338,83 +338,3 @@ def test_realsense_without_pyrealsense2_says_how_to_install_it(monkeypatch):
 def test_other_backends_do_not_need_pyrealsense2(monkeypatch, stamped_video):
     monkeypatch.setitem(sys.modules, "pyrealsense2", None)
     make_source(CameraConfig(name="f", backend="opencv", device=str(stamped_video)))
-
-
-def _fake_pyrealsense2(frame_numbers: list[int]):
-    """Just enough of pyrealsense2 to drive RealSenseSource: a pipeline delivering numbered frames."""
-    calls = {}
-
-    class Frame:
-        def __init__(self, number):
-            self.number = number
-
-        def __bool__(self):
-            return True
-
-        def get_frame_number(self):
-            return self.number
-
-        def get_data(self):
-            return np.full((H, W, 3), self.number % 256, np.uint8)
-
-    class Frames:
-        def __init__(self, number):
-            self.number = number
-
-        def get_color_frame(self):
-            return Frame(self.number)
-
-    class Profile:
-        def get_stream(self, _stream):
-            return self
-
-        def as_video_stream_profile(self):
-            return self
-
-        def fps(self):
-            return 30
-
-    class Config:
-        def enable_device(self, serial):
-            calls["serial"] = serial
-
-        def enable_stream(self, *args):
-            calls["stream"] = args
-
-    class Pipeline:
-        def __init__(self):
-            self.numbers = list(frame_numbers)
-
-        def start(self, config):
-            return Profile()
-
-        def wait_for_frames(self, timeout_ms):
-            if not self.numbers:
-                raise RuntimeError("Frame didn't arrive within 1000")
-            return Frames(self.numbers.pop(0))
-
-        def stop(self):
-            calls["stopped"] = True
-
-    module = types.SimpleNamespace(
-        pipeline=Pipeline, config=Config,
-        stream=types.SimpleNamespace(color="color"), format=types.SimpleNamespace(rgb8="rgb8"),
-    )
-    return module, calls
-
-
-def test_realsense_source_counts_frame_number_gaps_as_skipped(monkeypatch, thread_exceptions):
-    module, calls = _fake_pyrealsense2([10, 11, 12, 15, 16])
-    monkeypatch.setitem(sys.modules, "pyrealsense2", module)
-    camera = Camera(CameraConfig(name="wrist", backend="realsense", serial="123456789012"))
-    camera.connect()
-    assert calls["serial"] == "123456789012"
-    assert calls["stream"] == ("color", 640, 480, "rgb8", 30)
-    assert camera.wait_for_frame(after_index=4, timeout=5) is None
-    stats = camera.stats()
-    assert stats.frames == 5 and stats.skipped_by_source == 2
-    assert stats.status == "unplugged" and "RuntimeError" in stats.last_error
-    assert camera.latest().image[0, 0, 0] == 16
-    camera.disconnect()
-    assert calls["stopped"]
-    assert not thread_exceptions

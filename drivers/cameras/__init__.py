@@ -21,7 +21,13 @@ from drivers.cameras.base import (
     SourceFrame,
 )
 from drivers.cameras.opencv_source import OpenCVSource
-from drivers.cameras.realsense_source import RealSenseSource, RealSenseUnavailableError, list_realsense_serials
+from drivers.cameras.realsense_source import (
+    RealSenseSource,
+    RealSenseUnavailableError,
+    depth_to_mm,
+    list_realsense_serials,
+    read_camera_info,
+)
 
 
 def make_source(config: CameraConfig, sim_factory: Callable[[CameraConfig], FrameSource] | None = None) -> FrameSource:
@@ -32,9 +38,14 @@ def make_source(config: CameraConfig, sim_factory: Callable[[CameraConfig], Fram
             raise CameraError(
                 f"camera {config.name!r}: backend 'opencv' needs `device` (a /dev/video path, an index or a video file)"
             )
-        return OpenCVSource(config.device, config.width, config.height, config.fps, name=config.name)
+        return OpenCVSource(config.device, config.width, config.height, config.fps,
+                            pace_files=config.pace_files, name=config.name)
     if config.backend == "realsense":
-        return RealSenseSource(config.serial, config.width, config.height, config.fps, name=config.name)
+        return RealSenseSource(
+            config.serial, config.width, config.height, config.fps,
+            file=config.file, depth=config.depth, timeout_s=config.frame_timeout_s,
+            realtime_playback=config.pace_files, name=config.name,
+        )
     if config.backend == "sim":
         if sim_factory is None:
             raise CameraError(
@@ -63,6 +74,8 @@ __all__ = [
     "RealSenseSource",
     "RealSenseUnavailableError",
     "SourceFrame",
+    "depth_to_mm",
     "list_realsense_serials",
     "make_source",
+    "read_camera_info",
 ]
