@@ -10,6 +10,7 @@ to the frame handed to the session is the path a plugged-in D435 takes. Playback
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -218,7 +219,8 @@ def test_the_end_of_a_recording_ends_the_stream_and_connect_plays_it_again(tmp_p
     assert camera.latest() is first_run[-1]  # the last frame stays available
     camera.connect()  # closes the ended pipeline and opens the recording again
     second_run = play_to_the_end(camera)
-    assert second_run[0].index == 0 and second_run[-1].device_frame_number == 7
+    assert second_run[-1].device_frame_number == 7
+    assert all(frame.index == frame.device_frame_number for frame in second_run)  # counted from 0 again
     stats = camera.stats()
     assert stats.frames == 8 and stats.skipped_by_source == 0  # counters start afresh
     camera.disconnect()
@@ -227,7 +229,9 @@ def test_the_end_of_a_recording_ends_the_stream_and_connect_plays_it_again(tmp_p
 
 class StallingSource(RealSenseSource):
     """A recording whose playback is paused after `deliver` frames, as a camera that stops
-    sending: the pipeline's waits then time out exactly as they would on a stalled device."""
+    sending: the pipeline's waits then time out exactly as they would on a stalled device.
+    Playback runs in real time here: unpaced playback blocks until its frames are read, so pausing
+    it from the reading thread could wait on itself."""
 
     def __init__(self, *args, deliver: int, **kwargs) -> None:
         super().__init__(*args, **kwargs)
@@ -243,7 +247,7 @@ def test_a_camera_that_stops_delivering_times_out_and_reconnects_when_frames_ret
     recording = record_software_camera(tmp_path / "stall.db3", FRONT_SERIAL, range(40))
     config = playback_config(recording, frame_timeout_s=0.3)
     source = StallingSource(recording.serial, W, H, FPS, file=recording.path, timeout_s=config.frame_timeout_s,
-                            realtime_playback=False, name=config.name, deliver=5)
+                            realtime_playback=True, name=config.name, deliver=5)
     camera = Camera(config, source=source)
     camera.connect()
     seen = play_to_the_end(camera)
@@ -253,10 +257,27 @@ def test_a_camera_that_stops_delivering_times_out_and_reconnects_when_frames_ret
     assert "no frame from RealSense recording" in stats.last_error and "0.30 s" in stats.last_error
     assert decode_frame_index(camera.latest().image) == seen[-1].device_frame_number
     source.deliver = None  # frames return: the device sends again
+    source.realtime_playback = False  # and unpaced, so that every frame can be counted
     camera.connect()
     again = play_to_the_end(camera)
     assert again[-1].device_frame_number == 39 and camera.stats().frames == 40
     camera.disconnect()
+    assert not thread_exceptions
+
+
+def test_disconnect_while_the_stream_stalls_returns_promptly_and_is_no_fault(tmp_path, thread_exceptions):
+    recording = record_software_camera(tmp_path / "stall.db3", FRONT_SERIAL, range(10))
+    config = playback_config(recording, frame_timeout_s=30.0)
+    source = StallingSource(recording.serial, W, H, FPS, file=recording.path, timeout_s=config.frame_timeout_s,
+                            realtime_playback=True, name=config.name, deliver=1)
+    camera = Camera(config, source=source)
+    camera.connect()
+    assert camera.wait_for_frame(timeout=10) is not None
+    started = time.monotonic()
+    camera.disconnect()  # the capture thread is inside a 30 s wait for a frame that will not come
+    assert time.monotonic() - started < 5.0
+    stats = camera.stats()
+    assert stats.status == "disconnected" and stats.last_error is None
     assert not thread_exceptions
 
 

@@ -113,8 +113,8 @@ class FrameSource(Protocol):
     HxWx3 uint8 RGB array; None means end of stream / unplugged. A `CameraError` raised by `read()`
     ends the stream with its message as the reason. Sources that can tell may expose
     `frames_skipped: int` (frames the device produced but this reader never received) and
-    `frames_repeated: int` (frames the device delivered twice, not passed on), both counted from
-    `open()`, and `device_info: dict[str, str]` (serial number, model, firmware...)."""
+    `frames_repeated: int` (frames the device delivered twice, not passed on) — RealSenseSource
+    counts both from `open()` — and `device_info: dict[str, str]` (serial number, model...)."""
 
     def open(self) -> float:
         """Start streaming; return the frame rate actually obtained (frames/s)."""
@@ -291,11 +291,10 @@ class Camera:
         while not self._stop.is_set():
             try:
                 frame = read_frame() if read_frame is not None else _plain_frame(source.read())
-            except CameraError as exc:  # the source's own words say what happened
-                self._end_stream(str(exc))
-                return
             except Exception as exc:  # an unplugged device must not take the process down
-                self._end_stream(f"{type(exc).__name__}: {exc}")
+                if not self._stop.is_set():  # a read cut short by disconnect() is no fault
+                    # A CameraError's own words say what happened; anything else is named by type.
+                    self._end_stream(str(exc) if isinstance(exc, CameraError) else f"{type(exc).__name__}: {exc}")
                 return
             t_capture = time.monotonic()
             if frame is None:

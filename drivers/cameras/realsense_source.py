@@ -26,6 +26,11 @@ INSTALL_HINT = "pip install 'isr-teleop[realsense]'  (or: pip install pyrealsens
 #: of a recording are noticed within one slice instead of after a whole frame timeout.
 WAIT_SLICE_S = 0.05
 
+#: After a recording's playback reports that it stopped, frames it already dispatched can still be
+#: on their way through librealsense's threads (more so on a loaded machine): the recording counts
+#: as ended once nothing has arrived for this long after the stop.
+END_OF_RECORDING_QUIET_S = 0.3
+
 #: The first frame after start may take longer than the steady-state timeout: the sensor powers up
 #: and auto-exposure settles. How long a D435 takes varies with USB link and firmware, so this is a
 #: parameter, not a fact the code relies on.
@@ -223,7 +228,7 @@ class RealSenseSource:
         first = self._last_frame_number is None
         timeout = self.first_frame_timeout_s if first else self.timeout_s
         deadline = time.monotonic() + timeout
-        playback_stopped_seen = False
+        playback_stopped_at: float | None = None
         while True:
             with self._lock:
                 pipeline = self._pipeline
@@ -243,19 +248,20 @@ class RealSenseSource:
                     self._sort(frames)
                     continue
                 stalled = self._held is None and time.monotonic() >= deadline
+            if self._pipeline is None:
+                return None  # closed while waiting: that is no fault of the stream
             if self.playback is not None and self._playback_stopped():
                 with self._lock:
                     if self._held is not None:
                         self._release_held()  # the last frame of the recording
                         continue
-                # A frame dispatched just before the playback stopped may still be on its way to
-                # the pipeline's queue: the end counts once a whole slice after it brought nothing.
-                if playback_stopped_seen:
+                if playback_stopped_at is None:
+                    playback_stopped_at = time.monotonic()
+                elif time.monotonic() - playback_stopped_at >= END_OF_RECORDING_QUIET_S:
                     raise CameraError(
                         f"end of stream: camera {self.name!r} played recording {self.file!r} to its end "
                         f"({self.frames_delivered} frames)"
                     )
-                playback_stopped_seen = True
                 continue
             if stalled:
                 which = "first frame" if first else "frame"
