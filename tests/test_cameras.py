@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import sys
 import threading
-import types
 
 import cv2
 import numpy as np
@@ -15,9 +14,11 @@ from drivers.cameras import (
     CameraConfig,
     CameraError,
     FrameSource,
+    FrameSourceWithMetadata,
     OpenCVSource,
     RealSenseSource,
     RealSenseUnavailableError,
+    SourceFrame,
     make_source,
 )
 from sim_drivers.camera import decode_frame_index, stamp_frame_index
@@ -202,6 +203,62 @@ def test_frames_are_read_only_so_consumers_cannot_corrupt_each_other():
         frame.image[0, 0, 0] = 1
 
 
+class MetadataSource(ScriptedSource):
+    """Frames with device metadata: frame numbers from `numbers`, a timestamp, optional depth."""
+
+    def __init__(self, numbers, *, depth_shape=None, end_with: BaseException | None = None) -> None:
+        super().__init__(len(numbers), fail_with=end_with)
+        self.numbers = list(numbers)
+        self.depth_shape = depth_shape
+        self.device_info = {"serial": "S1"}
+
+    def read_frame(self):
+        if self.produced >= self.count:
+            if self.fail_with is not None:
+                raise self.fail_with
+            return None
+        number = self.numbers[self.produced]
+        image = self.read()
+        depth = None if self.depth_shape is None else np.full(self.depth_shape, number, np.uint16)
+        return SourceFrame(image=image, frame_number=number, device_timestamp_ms=10.0 * number,
+                           timestamp_domain="hardware_clock", depth_mm=depth)
+
+
+def test_a_source_with_metadata_passes_frame_number_timestamp_and_depth_through():
+    source = MetadataSource([7, 8, 9], depth_shape=(H, W))
+    assert isinstance(source, FrameSourceWithMetadata) and not isinstance(ScriptedSource(1), FrameSourceWithMetadata)
+    with Camera(CameraConfig(name="cam", backend="sim"), source=source) as camera:
+        assert camera.wait_for_frame(after_index=2, timeout=5) is None
+        frame = camera.latest()
+        assert camera.device_info == {"serial": "S1"}
+    assert (frame.index, frame.device_frame_number, frame.device_timestamp_ms, frame.timestamp_domain) == (
+        2, 9, 90.0, "hardware_clock")
+    assert frame.depth_mm[0, 0] == 9 and not frame.depth_mm.flags.writeable
+    assert decode_frame_index(frame.image) == 2
+
+
+def test_frames_from_a_plain_source_carry_no_device_metadata():
+    with Camera(CameraConfig(name="cam", backend="sim"), source=ScriptedSource(1)) as camera:
+        frame = camera.wait_for_frame(timeout=5)
+        assert camera.device_info == {}
+    assert frame.device_frame_number is None and frame.device_timestamp_ms is None
+    assert frame.timestamp_domain is None and frame.depth_mm is None
+
+
+def test_a_depth_image_of_the_wrong_shape_ends_the_stream_with_a_reason():
+    with Camera(CameraConfig(name="cam", backend="sim"), source=MetadataSource([0], depth_shape=(H, W, 3))) as camera:
+        assert camera.wait_for_frame(timeout=5) is None
+        stats = camera.stats()
+    assert stats.status == "unplugged" and "depth" in stats.last_error and f"({H}, {W})" in stats.last_error
+
+
+def test_a_camera_error_from_the_source_is_the_reason_word_for_word():
+    source = MetadataSource([0, 1], end_with=CameraError("end of stream: recording x.db3 played to its end"))
+    with Camera(CameraConfig(name="cam", backend="sim"), source=source) as camera:
+        assert camera.wait_for_frame(after_index=1, timeout=5) is None
+        assert camera.stats().last_error == "end of stream: recording x.db3 played to its end"
+
+
 # ---------------------------------------------------------------------------------- make_source
 def test_make_source_builds_each_backend_or_says_what_is_missing():
     assert isinstance(make_source(CameraConfig(name="f", backend="opencv", device="/dev/video4")), OpenCVSource)
@@ -267,6 +324,7 @@ def test_opencv_backend_refuses_a_file_of_the_wrong_size(stamped_video):
 
 
 # ---------------------------------------------------------------------------------- RealSense
+# The backend itself is tested through librealsense in test_realsense.py.
 def test_realsense_without_pyrealsense2_says_how_to_install_it(monkeypatch):
     monkeypatch.setitem(sys.modules, "pyrealsense2", None)  # makes `import pyrealsense2` fail
     config = CameraConfig(name="wrist", backend="realsense", serial="123456789012")
@@ -280,83 +338,3 @@ def test_realsense_without_pyrealsense2_says_how_to_install_it(monkeypatch):
 def test_other_backends_do_not_need_pyrealsense2(monkeypatch, stamped_video):
     monkeypatch.setitem(sys.modules, "pyrealsense2", None)
     make_source(CameraConfig(name="f", backend="opencv", device=str(stamped_video)))
-
-
-def _fake_pyrealsense2(frame_numbers: list[int]):
-    """Just enough of pyrealsense2 to drive RealSenseSource: a pipeline delivering numbered frames."""
-    calls = {}
-
-    class Frame:
-        def __init__(self, number):
-            self.number = number
-
-        def __bool__(self):
-            return True
-
-        def get_frame_number(self):
-            return self.number
-
-        def get_data(self):
-            return np.full((H, W, 3), self.number % 256, np.uint8)
-
-    class Frames:
-        def __init__(self, number):
-            self.number = number
-
-        def get_color_frame(self):
-            return Frame(self.number)
-
-    class Profile:
-        def get_stream(self, _stream):
-            return self
-
-        def as_video_stream_profile(self):
-            return self
-
-        def fps(self):
-            return 30
-
-    class Config:
-        def enable_device(self, serial):
-            calls["serial"] = serial
-
-        def enable_stream(self, *args):
-            calls["stream"] = args
-
-    class Pipeline:
-        def __init__(self):
-            self.numbers = list(frame_numbers)
-
-        def start(self, config):
-            return Profile()
-
-        def wait_for_frames(self, timeout_ms):
-            if not self.numbers:
-                raise RuntimeError("Frame didn't arrive within 1000")
-            return Frames(self.numbers.pop(0))
-
-        def stop(self):
-            calls["stopped"] = True
-
-    module = types.SimpleNamespace(
-        pipeline=Pipeline, config=Config,
-        stream=types.SimpleNamespace(color="color"), format=types.SimpleNamespace(rgb8="rgb8"),
-    )
-    return module, calls
-
-
-def test_realsense_source_counts_frame_number_gaps_as_skipped(monkeypatch, thread_exceptions):
-    module, calls = _fake_pyrealsense2([10, 11, 12, 15, 16])
-    monkeypatch.setitem(sys.modules, "pyrealsense2", module)
-    camera = Camera(CameraConfig(name="wrist", backend="realsense", serial="123456789012"))
-    camera.connect()
-    assert calls["serial"] == "123456789012"
-    assert calls["stream"] == ("color", 640, 480, "rgb8", 30)
-    assert camera.wait_for_frame(after_index=4, timeout=5) is None
-    stats = camera.stats()
-    assert stats.frames == 5 and stats.skipped_by_source == 2
-    assert stats.status == "unplugged" and "RuntimeError" in stats.last_error
-    assert camera.latest().image[0, 0, 0] == 16
-    camera.disconnect()
-    assert calls["stopped"]
-    assert not thread_exceptions
