@@ -352,6 +352,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"config error: {exc}", file=sys.stderr)
         return 2
     except Exception as exc:  # noqa: BLE001 - known operator-facing errors get one clear line
+        from app.control import ControlError
         from app.datasets import DatasetError
         from drivers.alicia_d import AliciaDError
         from drivers.cameras import CameraError
@@ -359,6 +360,9 @@ def main(argv: list[str] | None = None) -> int:
 
         if isinstance(exc, DatasetError):
             print(f"dataset error: {exc}", file=sys.stderr)
+            return 1
+        if isinstance(exc, ControlError):
+            print(f"error: {exc}", file=sys.stderr)
             return 1
         if isinstance(exc, (AliciaDError, PiperError, CameraError)):
             print(f"rig error: {exc}", file=sys.stderr)

@@ -151,6 +151,7 @@ class OperatorSettings:
     styles: tuple[str, ...] = OPERATOR_STYLES
     idle_s: float = 4.0
     time_scale: float = 1.0
+    press_buttons: bool = True  # false: it moves the leader but leaves start/stop to the keys or ctl
 
 
 @dataclass(frozen=True)
@@ -449,6 +450,7 @@ def _operator(s: _Section) -> OperatorSettings:
         styles=tuple(styles),
         idle_s=s.number("idle_s", 4.0, lo=0.5, hi=1e6),
         time_scale=s.number("time_scale", 1.0, lo=0.05, hi=20.0),
+        press_buttons=s.boolean("press_buttons", True),
     )
     s.check_unknown()
     return out

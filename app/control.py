@@ -49,7 +49,8 @@ SNAPSHOT_SKIP_PENDING_BYTES = 64 * 1024
 STALL_TIMEOUT_S = 5.0
 REQUESTS_PER_S = 200.0
 REQUEST_BURST = 100
-IDLE_WAKE_S = 0.05  # how often the I/O thread looks for new events when no snapshot is due
+IDLE_WAKE_S = 0.05
+MAX_SOCKET_PATH_BYTES = 107  # sun_path holds 108 bytes with the terminating NUL  # how often the I/O thread looks for new events when no snapshot is due
 
 
 class ControlError(RuntimeError):
@@ -128,6 +129,10 @@ class ControlServer:
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
+        if len(os.fsencode(self.path)) > MAX_SOCKET_PATH_BYTES:
+            raise ControlError(f"control socket path {self.path} is {len(os.fsencode(self.path))} bytes long; Unix "
+                               f"sockets allow {MAX_SOCKET_PATH_BYTES}: choose a shorter [daemon].socket_path "
+                               "(or --socket)")
         if self.path.exists() or self.path.is_symlink():
             if socket_is_live(self.path):
                 raise ControlError(f"{self.path}: another daemon is already listening there")

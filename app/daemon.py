@@ -122,6 +122,9 @@ class Daemon:
             "limits": {"joint_min_rad": list(cfg.safety.joint_min_rad), "joint_max_rad": list(cfg.safety.joint_max_rad),
                        "gripper_min_m": cfg.gripper.stroke_min_m, "gripper_max_m": cfg.gripper.stroke_max_m},
             "scheduling": self.scheduling.to_wire(),
+            "clients": self.server.client_count,
+            # Every Python thread by name with its native id (what `top -H` shows as the process's name).
+            "threads": {thread.name: thread.native_id for thread in threading.enumerate()},
             "commands": list(COMMANDS),
         }
 
@@ -209,6 +212,8 @@ class Daemon:
                 raise
             opened = True
             self.session.start_loop()
+            self.session.wait_for_loop_start(2.0)
+            self._schedule_io_threads()
             self._health_thread = threading.Thread(target=self._watch_health, name="rig-health", daemon=True)
             self._health_thread.start()
             if cfg.daemon.auto_engage:

@@ -77,7 +77,7 @@ class Rig:
             return LeaderPose(joints_rad=mapping.leader_joints(sample.joints_rad),
                               gripper=float(sample.gripper),
                               left_button=bool(sample.left_button),
-                              right_button=bool(sample.right_button))
+                              right_button=bool(sample.right_button) and cfg.operator.press_buttons)
 
         leader_sim = SimAliciaD(leader_pose)
         leader_sim.start()

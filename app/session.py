@@ -203,6 +203,13 @@ class Session:
         self._thread = threading.Thread(target=self._loop, name="control-tick", daemon=True)
         self._thread.start()
 
+    def wait_for_loop_start(self, timeout: float) -> bool:
+        """True once the control tick's thread runs (its native id is known, e.g. to schedule it)."""
+        deadline = time.monotonic() + timeout
+        while self.control_thread_id is None and time.monotonic() < deadline:
+            time.sleep(0.005)
+        return self.control_thread_id is not None
+
     def stop_loop(self) -> None:
         self._stop.set()
         if self._thread is not None:

@@ -69,6 +69,18 @@ class EpisodeTiming:
         d = self.duration_s
         return self.ticks / d if d > 0 else 0.0
 
+    def late_ticks(self, skip_s: float = 1.0) -> dict:
+        """Where the worst tick fell and how many were late; the p99 without the first ``skip_s``
+        (a cost at an episode's start shows there, a steady one everywhere)."""
+        if not self.period_errors_s:
+            return {"worst_ms": 0.0, "worst_at_s": 0.0, "p99_after_first_s_ms": 0.0, "over_2ms": 0, "over_10ms": 0}
+        errors = np.abs(np.asarray(self.period_errors_s)) * 1e3
+        worst = int(np.argmax(errors))
+        rest = errors[int(skip_s / self.period_s):]
+        return {"worst_ms": float(errors[worst]), "worst_at_s": round(worst * self.period_s, 3),
+                "p99_after_first_s_ms": float(np.percentile(rest, 99)) if rest.size else 0.0,
+                "over_2ms": int((errors > 2.0).sum()), "over_10ms": int((errors > 10.0).sum())}
+
     def summary(self) -> dict:
         return {
             "ticks": self.ticks,
@@ -81,4 +93,5 @@ class EpisodeTiming:
             "camera_age": {k: _percentiles_ms(v) for k, v in self.camera_ages_s.items()},
             "camera_repeated_frames": dict(self.camera_repeats),
             "camera_skipped_frames": dict(self.camera_skipped),
+            "late_ticks": self.late_ticks(),
         }

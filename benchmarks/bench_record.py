@@ -1,7 +1,8 @@
 """Recording benchmark on the simulated rig: this application's write path beside LeRobot's default.
 
-Prints a Markdown report (command line, machine, one column per write path and episode length).
-Usage:  .venv/bin/python benchmarks/bench_record.py [--durations 30,120,300 | --quick] [--json out.json]
+Prints a Markdown report (command line, machine, one column per run and episode length).
+Usage:  .venv/bin/python benchmarks/bench_record.py [--durations 30,120,300 | --quick] [--frontends headless,tui]
+            [--estop-trials 20] [--session-s 600] [--json out.json]
 
 Setup: the simulated rig of `config/sim.toml` (two 640x480 cameras at 30 Hz, the Alicia-D leader on a
 pty, the Piper on a python-can virtual bus). The synthetic operator keeps moving the arm (so the
@@ -11,10 +12,17 @@ worker process, so memory and CPU figures are not mixed, and records one unrepor
 first (first-use costs such as creating the dataset are not what a long session pays per episode).
 
 Write paths:
-- **isr-teleop**: `app.session.Session` as the daemon runs it: the 30 Hz control tick queues one
-  frame per tick to the raw-writer thread (streaming encoding), `save` commits the episode, and the
-  standardized (ISR) copy is written by the background worker process. The next episode starts only
-  after that copy is done, so every figure belongs to one episode.
+- **isr-teleop**, as labs run it: the recording daemon (`isr-teleop record --headless`) in its own
+  process, driven over its control socket by this benchmark's client (2 Hz status polls); with the
+  front end **headless** nothing else is attached, with **tui** the real TUI (`isr-teleop tui
+  --attach`) runs in a pseudo-terminal beside it, drawing the 15 Hz snapshot stream. The 30 Hz tick
+  queues one frame per tick to the raw-writer thread (streaming encoding), `save` commits the
+  episode, and the standardized (ISR) copy is written by the daemon's background worker process.
+  The next episode starts only after that copy is done, so every figure belongs to one episode;
+  the per-episode timing comes from the raw dataset's `meta/recording.json`. After the episodes,
+  `--estop-trials` e-stops measure key press (TUI) or `ctl estop` (headless) -> the stop frame on
+  the bus. `--session-s` adds an operator session: the synthetic operator records on its own (its
+  buttons start and save episodes) with the TUI attached, and every episode is reported.
 - **LeRobot default**: the same Session and rig do the teleoperation (the tick maps the leader to
   the follower, not recording), and a separate 30 Hz loop with absolute deadlines reads follower
   state, command and both cameras' latest frames and calls `LeRobotDataset.add_frame` per tick, on
@@ -71,7 +79,13 @@ sys.path.insert(1, str(REPO / "tests"))  # recording_helpers.sim_config: the rig
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 PAGE_KB = os.sysconf("SC_PAGE_SIZE") // 1024
 MODES = ("isr-teleop", "lerobot")
-MODE_TITLES = {"isr-teleop": "isr-teleop", "lerobot": "LeRobot default"}
+FRONTENDS = ("headless", "tui")
+# One run per write path and front end, each in its own worker process (and its own daemon).
+RUNS = ("isr-teleop:headless", "isr-teleop:tui", "lerobot")
+RUN_TITLES = {"isr-teleop:headless": "isr-teleop headless", "isr-teleop:tui": "isr-teleop + TUI",
+              "lerobot": "LeRobot default", "session": "operator session + TUI"}
+TARGET_MAX_MS = 25.0
+TARGET_ESTOP_P99_MS = 20.0
 RSS_SAMPLE_S = 0.5
 RSS_REFERENCE_S = 10.0
 # Targets of the recording path (printed beside the numbers).
@@ -193,10 +207,11 @@ class CpuMeter:
 
 
 class RssSampler:
-    """VmRSS of this process and of its children every `interval` s, from a daemon thread."""
+    """VmRSS of a process (default: this one) and of its children every `interval` s, from a thread."""
 
-    def __init__(self, interval: float = RSS_SAMPLE_S) -> None:
+    def __init__(self, interval: float = RSS_SAMPLE_S, pid: int | None = None) -> None:
         self.interval = interval
+        self.pid = pid
         # (t, VmRSS of this process, VmRSS of this process + private memory of its children), MB
         self.samples: list[tuple[float, float, float]] = []
         self._lock = threading.Lock()
@@ -211,8 +226,8 @@ class RssSampler:
         self._thread.join(2.0)
 
     def sample(self) -> None:
-        own = _rss_mb() or 0.0
-        tree = own + sum(_private_mb(pid) or 0.0 for pid in descendants())
+        own = _rss_mb(self.pid or "self") or 0.0
+        tree = own + sum(_private_mb(pid) or 0.0 for pid in descendants(self.pid))
         with self._lock:
             self.samples.append((time.monotonic(), own, tree))
 
@@ -391,92 +406,278 @@ def _aborted_result(duration: float, exc: TooManyAborts) -> dict:
     return {"duration_s": duration, "failed": str(exc), "aborted_attempts": exc.aborts}
 
 
-def run_isr_teleop(args, workdir: Path, results: list[dict]) -> None:
-    from app.session import State
-    from recording_helpers import sim_config
-
-    config = sim_config(workdir / "isr-teleop", operator_idle_s=args.operator_idle_s)
-    sampler = RssSampler()
-    sampler.start()
-    session = None
+def _thread_cpu_s(pid: int, names: dict[int, str] | None = None) -> dict[str, float]:
+    """CPU seconds of each thread of a live process, by name: ``names`` (native id -> Python thread
+    name) where given, else the kernel's (Python does not name OS threads; those are C threads)."""
+    out: dict[str, float] = {}
     try:
-        session = _start_rig_session(config, with_writers=True)
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            stat = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
+        except OSError:
+            continue
+        name = (names or {}).get(int(tid)) or f"{stat[stat.index('(') + 1: stat.rindex(')')]} (C threads)"
+        fields = stat[stat.rindex(")") + 2:].split()
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / CLK_TCK
+    return out
 
-        def copy_failures() -> list[str]:
-            # The tick moves the copy worker's errors into the session's messages.
-            return [m for m in list(session.messages) if m.startswith("standardized copy failed")]
 
+class ProcessCpu:
+    """CPU of named processes (and of each thread of the first) between start and stop, in cores."""
+
+    def __init__(self, pids: dict[str, int | None], thread_names: dict[int, str] | None = None):
+        self.pids = {name: pid for name, pid in pids.items() if pid}
+        self.thread_names = thread_names or {}
+        self.t0 = time.monotonic()
+        self.cpu0 = {name: _stat_cpu_s(pid) or 0.0 for name, pid in self.pids.items()}
+        first = next(iter(self.pids.values()), None)
+        self.threads0 = _thread_cpu_s(first, self.thread_names) if first else {}
+        self.host0 = host_busy_s()
+        self.self0 = _stat_cpu_s(os.getpid()) or 0.0
+
+    def stop(self) -> dict:
+        wall = max(time.monotonic() - self.t0, 1e-9)
+        out = {"wall_s": wall, "processes": {}, "threads": {}, "other_processes_cores": None}
+        for name, pid in self.pids.items():
+            cpu = _stat_cpu_s(pid)
+            out["processes"][name] = None if cpu is None else (cpu - self.cpu0[name]) / wall
+        host1 = host_busy_s()
+        if self.host0 is not None and host1 is not None:
+            ours = sum(v or 0.0 for v in out["processes"].values()) * wall
+            ours += (_stat_cpu_s(os.getpid()) or 0.0) - self.self0  # this benchmark's own client
+            out["other_processes_cores"] = max(0.0, (host1 - self.host0) - ours) / wall
+        first = next(iter(self.pids.values()), None)
+        if first:
+            for thread, cpu in _thread_cpu_s(first, self.thread_names).items():
+                used = (cpu - self.threads0.get(thread, 0.0)) / wall
+                if used >= 0.005:
+                    out["threads"][thread] = used
+        return out
+
+
+def _sim_config_text(workdir: Path, *, name: str, socket_path: Path, channel: str, idle_s: float,
+                     press_buttons: bool) -> str:
+    """config/sim.toml for one benchmark daemon: its own CAN channel, socket and dataset root."""
+    import re
+
+    text = (REPO / "config" / "sim.toml").read_text()
+    values = {("follower", "channel"): f'"{channel}"', ("dataset", "root"): f'"{workdir}"',
+              ("dataset", "name"): f'"{name}"', ("daemon", "socket_path"): f'"{socket_path}"',
+              ("operator", "idle_s"): repr(float(idle_s)),
+              ("operator", "press_buttons"): "true" if press_buttons else "false"}
+    lines = text.splitlines()
+    section = ""
+    for i, line in enumerate(lines):
+        header = re.match(r"^\[+([\w.]+)\]+", line)
+        if header:
+            section = header.group(1)
+            continue
+        key = re.match(r"^(\w+) = ", line)
+        if key and (section, key.group(1)) in values:
+            lines[i] = f"{key.group(1)} = {values.pop((section, key.group(1)))}"
+    assert not values, f"keys not found in config/sim.toml: {values}"
+    text = "\n".join(lines) + "\n"
+    return text
+
+
+class DaemonUnderTest:
+    """`isr-teleop record --headless` as a lab runs it, optionally with the TUI attached in a terminal,
+    and the benchmark's own client on the same socket (polling at 2 Hz, as a light ctl would)."""
+
+    def __init__(self, workdir: Path, *, frontend: str, idle_s: float, press_buttons: bool):
+        from app.client import DaemonClient
+        from app.daemon_process import DaemonProcess, daemon_command
+
+        workdir.mkdir(parents=True, exist_ok=True)
+        # Unix socket paths are limited to 107 bytes; the work directory may be deep.
+        self.socket_path = Path(tempfile.mkdtemp(prefix="isr-bench-")) / "daemon.sock"
+        config_path = workdir / "rig.toml"
+        config_path.write_text(_sim_config_text(workdir / "data", name="bench", socket_path=self.socket_path,
+                                                channel=f"bench-can-{os.getpid()}", idle_s=idle_s,
+                                                press_buttons=press_buttons))
+        self.raw_dir = workdir / "data" / "bench" / "raw"
+        self.daemon = DaemonProcess(daemon_command(config_path=config_path, root=workdir / "data", name="bench",
+                                                   socket_path=self.socket_path),
+                                    socket_path=self.socket_path, log_path=workdir / "daemon.log").start()
+        if not self.daemon.wait_for_socket(120):
+            raise RuntimeError(f"the daemon did not start: {self.daemon.failure_reason()}")
+        self.client = DaemonClient(self.socket_path, rate_hz=2.0).start()
+        _wait(lambda: self.client.snapshot is not None and self.client.snapshot.state == "teleop", 120,
+              "the daemon to engage")
+        self.tui = None
+        if frontend == "tui":
+            from recording_helpers import TerminalProcess
+
+            self.tui = TerminalProcess([sys.executable, "-m", "app.cli", "tui", "--attach", "--socket",
+                                        str(self.socket_path)], cwd=REPO)
+            _wait(lambda: self.client.request("hello")["clients"] >= 2, 60, "the TUI to attach")
+            time.sleep(2.0)  # its first full draw
+        _log(f"daemon pid {self.daemon.pid} engaged; front end: {frontend}; scheduling: "
+             f"{self.client.request('hello')['scheduling']['summary']}")
+
+    def cpu_meter(self) -> "ProcessCpu":
+        threads = self.client.request("hello")["threads"]
+        return ProcessCpu(self.pids(), {tid: name for name, tid in threads.items() if tid})
+
+    def pids(self) -> dict[str, int | None]:
+        daemon_pid = self.daemon.pid
+        workers = [pid for pid in descendants(daemon_pid)]
+        return {"daemon": daemon_pid, "copy worker": workers[0] if workers else None,
+                "tui": self.tui.proc.pid if self.tui is not None else None}
+
+    def status(self) -> dict:
+        return self.client.request("status", timeout=10)
+
+    def command(self, name: str, **args) -> dict:
+        reply = self.client.request(name, timeout=10, **args)
+        if not reply.get("ok"):
+            raise RuntimeError(f"{name}: {reply.get('error')}")
+        return reply
+
+    def timing(self, episode_index: int) -> dict | None:
+        from app.episode_log import read_recording_meta
+
+        return read_recording_meta(self.raw_dir).get("episodes", {}).get(str(episode_index))
+
+    def estop_latency(self, trials: int) -> list[float]:
+        """Key (TUI) or ctl (headless) -> the e-stop frame on the bus, per trial, in ms; the arm is
+        reset and engaged again between trials."""
+        latencies = []
+        self.client.pop_events()
+        for _ in range(trials):
+            t0 = time.monotonic()
+            if self.tui is not None:
+                self.tui.press(b"x")
+            else:
+                self.client.send("estop")
+            event = _wait(lambda: next((e for e in self.client.pop_events() if e.kind == "estop"), None), 10,
+                          "the e-stop event")
+            if event.data.get("sent_monotonic") is not None:
+                latencies.append((event.data["sent_monotonic"] - t0) * 1e3)
+            _wait(lambda: self.status()["state"] == "estop", 10, "the e-stop state")
+            self.command("reset")
+            _wait(lambda: self.status()["state"] == "idle", 30, "the reset")
+            self.command("engage")
+            _wait(lambda: self.status()["state"] == "teleop", 30, "engaged again")
+        return latencies
+
+    def close(self) -> None:
+        try:
+            if self.daemon.poll() is None:
+                try:
+                    self.client.request("shutdown", mode="discard", timeout=10)
+                except Exception:  # noqa: BLE001 - the signal below stops it anyway
+                    pass
+                if self.daemon.wait(300) is None:
+                    self.daemon.terminate()
+        finally:
+            self.client.close()
+            if self.tui is not None:
+                self.tui.kill_with_its_terminal()
+
+
+def run_isr_teleop(args, workdir: Path, results: list[dict]) -> None:
+    """The product's write path as labs run it: the daemon process, headless or with the TUI."""
+    frontend = args.frontend
+    rig = DaemonUnderTest(workdir / f"isr-teleop-{frontend}", frontend=frontend, idle_s=args.operator_idle_s,
+                          press_buttons=False)
+    sampler = RssSampler(pid=rig.daemon.pid)
+    sampler.start()
+    try:
         def record(duration: float) -> dict:
-            _wait(lambda: session.ready, args.copy_timeout, "the session to be ready")
-            before = camera_counters(session.rig)
-            cpu = CpuMeter()
+            _wait(lambda: rig.status()["ready"], args.copy_timeout, "the daemon to be ready")
+            count = len(rig.status()["episodes"])
+            cpu = rig.cpu_meter()
             t_start = time.monotonic()
-            count = len(session.episodes)
-            session.command("start")
-            _wait(lambda: len(session.episodes) > count and session.state == State.RECORDING, 10,
-                  "recording to start")
-            episode = session.episodes[-1]
-            # The session drops its EpisodeTiming at save; keep it for where the late ticks fell.
-            live_timing = session._timing
+            rig.command("start")
+            _wait(lambda: len(rig.status()["episodes"]) > count, 10, "recording to start")
             while time.monotonic() - t_start < duration:
-                if episode.state != "recording":
-                    raise EpisodeAborted(f"{episode.state} after {time.monotonic() - t_start:.1f} s: "
-                                         f"{episode.message}")
-                time.sleep(0.05)
+                episode = rig.status()["episodes"][-1]
+                if episode["state"] != "recording":
+                    raise EpisodeAborted(f"{episode['state']} after {time.monotonic() - t_start:.1f} s: "
+                                         f"{episode['message']}")
+                time.sleep(max(0.0, min(0.5, duration - (time.monotonic() - t_start))))
             cpu_rec = cpu.stop()
             t_save = time.monotonic()
-            after = camera_counters(session.rig)
-            cpu = CpuMeter()
-            failed_before = len(copy_failures())
-            session.command("save")
-            _wait(lambda: episode.state not in ("recording", "saving"), args.copy_timeout, "the save")
+            cpu = rig.cpu_meter()
+            rig.command("save")
+            episode = _wait(lambda: (lambda e: e if e["state"] not in ("recording", "saving") else None)(
+                rig.status()["episodes"][count]), args.copy_timeout, "the save")
+            if episode["state"] == "aborted":
+                raise EpisodeAborted(f"aborted at the save: {episode['message']}")
+            if episode["state"] != "saved":
+                raise RuntimeError(f"episode not saved ({episode['state']}): {episode['message']}")
             t_ready = time.monotonic()
-            if episode.state == "aborted":  # a device went stale just before the save
-                raise EpisodeAborted(f"aborted at the save: {episode.message}")
-            if episode.state != "saved":
-                raise RuntimeError(f"episode not saved ({episode.state}): {episode.message}; "
-                                   f"session said: {list(session.messages)[-5:]}")
-
-            def copy_done():
-                for index, kept, total in list(session.copier.completed):
-                    if index == episode.episode_index:
-                        return (kept, total)
-                failed = copy_failures()
-                if len(failed) > failed_before:
-                    raise RuntimeError(failed[-1])
-                return None
-
-            kept, total = _wait(copy_done, args.copy_timeout, "the standardized copy")
+            episode = _wait(lambda: (lambda e: e if e["isr_frames"] is not None else None)(
+                rig.status()["episodes"][count]), args.copy_timeout, "the standardized copy")
             t_copy = time.monotonic()
             cpu_save = cpu.stop()
+            timing = rig.timing(episode["episode_index"]) or {}
             return _episode_result(
-                duration, episode.timing, camera_deltas(before, after), cpu_rec, cpu_save,
+                duration, timing, {}, _cores(cpu_rec), _cores(cpu_save),
                 rss_summary(sampler, t_start, t_save, t_copy),
-                late_ticks=late_ticks(live_timing),
-                save_to_ready_s=episode.save_latency_s,
+                late_ticks=timing.get("late_ticks"),
+                save_to_ready_s=timing.get("save_latency_s"),
                 save_to_ready_observed_s=t_ready - t_save,
                 copy_done_s=t_copy - t_save,
-                isr_kept=kept, isr_total=total, episode_index=episode.episode_index,
+                isr_kept=episode["isr_frames"], isr_total=episode["frames"],
+                episode_index=episode["episode_index"], process_cpu=cpu_rec,
             )
 
         if args.warmup_s > 0:
-            _log(f"isr-teleop: warm-up episode of {args.warmup_s:g} s")
+            _log(f"isr-teleop {frontend}: warm-up episode of {args.warmup_s:g} s")
             _with_retries(args, "isr-teleop", lambda: record(args.warmup_s))
         for duration in args.durations:
-            _log(f"isr-teleop: episode of {duration:g} s")
+            _log(f"isr-teleop {frontend}: episode of {duration:g} s")
             try:
                 results.append(_with_retries(args, "isr-teleop", lambda: record(duration)))
             except TooManyAborts as exc:  # the longer episodes are still worth measuring
                 results.append(_aborted_result(duration, exc))
-                _log(f"isr-teleop: {duration:g} s not measured: {exc}")
+                _log(f"isr-teleop {frontend}: {duration:g} s not measured: {exc}")
                 continue
             r = results[-1]
-            _log(f"isr-teleop: {duration:g} s done: p99 {r['period_error_ms']['p99_ms']:.2f} ms, "
-                 f"save-to-ready {r['save_to_ready_s']:.2f} s, copy {r['copy_done_s']:.1f} s")
+            _log(f"isr-teleop {frontend}: {duration:g} s done: p99 {r['period_error_ms']['p99_ms']:.2f} ms, "
+                 f"max {r['period_error_ms']['max_ms']:.1f} ms, copy {r['copy_done_s']:.1f} s")
+        if args.estop_trials:
+            _log(f"isr-teleop {frontend}: {args.estop_trials} e-stops")
+            results.append({"estop_latency_ms": rig.estop_latency(args.estop_trials), "duration_s": "estop"})
     finally:
-        if session is not None:
-            session.close(save_in_progress=False, wait_for_copies=False)
         sampler.stop()
+        rig.close()
+
+
+def _cores(cpu: dict) -> dict:
+    """ProcessCpu figures in the shape of CpuMeter's: the daemon is 'self', the rest 'children'."""
+    processes = cpu["processes"]
+    own = processes.get("daemon") or 0.0
+    others = sum(v or 0.0 for k, v in processes.items() if k != "daemon")
+    return {"wall_s": cpu["wall_s"], "self_cores": own, "children_cores": others, "cores": own + others,
+            "other_processes_cores": cpu["other_processes_cores"]}
+
+
+def run_operator_session(args, workdir: Path, results: list[dict]) -> None:
+    """The synthetic operator records on its own for --session-s with the TUI attached, as an
+    operator's session would go: every episode it saves or that is aborted is reported."""
+    rig = DaemonUnderTest(workdir / "session", frontend="tui", idle_s=4.0, press_buttons=True)
+    try:
+        cpu = rig.cpu_meter()
+        deadline = time.monotonic() + args.session_s
+        while time.monotonic() < deadline:
+            time.sleep(1.0)
+            if rig.daemon.poll() is not None:
+                raise RuntimeError(f"the daemon exited: {rig.daemon.failure_reason()}")
+        cpu_session = cpu.stop()
+        episodes = rig.status()["episodes"]
+        for episode in episodes:
+            timing = rig.timing(episode["episode_index"]) if episode["episode_index"] is not None else None
+            results.append({"number": episode["number"], "state": episode["state"], "frames": episode["frames"],
+                            "message": episode["message"], "timing": timing})
+        results.append({"session_cpu": cpu_session, "duration_s": "session"})
+    finally:
+        rig.close()
 
 
 class LeRobotLoop:
@@ -649,7 +850,11 @@ def worker_main(args) -> int:
     workdir = Path(args.workdir)
     out = {"mode": args.worker, "episodes": [], "error": None}
     try:
-        runner = run_isr_teleop if args.worker == "isr-teleop" else run_lerobot
+        if args.worker.startswith("isr-teleop:"):
+            args.frontend = args.worker.split(":", 1)[1]
+            runner = run_isr_teleop
+        else:
+            runner = {"lerobot": run_lerobot, "session": run_operator_session}[args.worker]
         runner(args, workdir, out["episodes"])  # episodes done so far are reported even after a failure
     except KeyboardInterrupt:
         out["error"] = "interrupted"
@@ -703,15 +908,15 @@ def rss_flat(episodes: list[dict]) -> tuple[bool | None, str]:
 
 
 def table(durations: list[float], runs: dict[str, dict]) -> str:
-    columns = []  # (mode, episode dict or None)
+    columns = []  # (run, episode dict or None)
     for d in durations:
-        for mode in MODES:
+        for mode in RUNS:
             run = runs.get(mode)
             if run is None:
                 continue
             episode = next((e for e in run["episodes"] if e["duration_s"] == d), None)
             columns.append((mode, d, episode))
-    header = "| metric | target | " + " | ".join(f"{MODE_TITLES[m]} {d:g} s" for m, d, _ in columns) + " |"
+    header = "| metric | target | " + " | ".join(f"{RUN_TITLES[m]} {d:g} s" for m, d, _ in columns) + " |"
     lines = [header, "|" + "---|" * (2 + len(columns))]
 
     def row(label: str, target: str, cell):
@@ -735,13 +940,16 @@ def table(durations: list[float], runs: dict[str, dict]) -> str:
     row("loop period error p99 (ms)", f"< {TARGET_P99_MS:g}", lambda m, e: _fmt(
         (e["period_error_ms"] or {}).get("p99_ms"), 2)
         + _mark((e["period_error_ms"] or {}).get("p99_ms", 1e9) < TARGET_P99_MS))
-    row("loop period error max (ms)", "", pe("max_ms"))
+    row("loop period error max (ms)", f"< {TARGET_MAX_MS:g} (with the TUI)", lambda m, e: _fmt(
+        (e["period_error_ms"] or {}).get("max_ms"), 1) + (_mark((e["period_error_ms"] or {}).get("max_ms", 1e9)
+                                                              < TARGET_MAX_MS) if m.startswith("isr") else ""))
     def late(m, e):
         lt = e.get("late_ticks")
         if not lt:
             return "—"
         return (f"{_fmt(lt['p99_after_first_s_ms'], 2)}; worst at {lt['worst_at_s']:.1f} s; "
-                f">2 ms: {lt['ticks_over_2ms']}, >10 ms: {lt['ticks_over_10ms']}")
+                f">2 ms: {lt.get('over_2ms', lt.get('ticks_over_2ms'))}, "
+                f">10 ms: {lt.get('over_10ms', lt.get('ticks_over_10ms'))}")
 
     row("p99 without the first second (ms); worst tick at; late ticks", "", late)
     def follower_age(m, e):
@@ -759,6 +967,8 @@ def table(durations: list[float], runs: dict[str, dict]) -> str:
         + _mark(_sum(e["camera_repeated_frames"]) == 0))
     def stats_dropped(m, e):
         cams = e["camera_stats"].values()
+        if not cams:
+            return "n/a (in the daemon)"
         total = sum(c["dropped"] for c in cams)
         return (f"{total} (source skipped {sum(c['skipped_by_source'] for c in cams)}, overwritten unread "
                 f"{sum(c['overwritten_unread'] for c in cams)})" + _mark(total == 0))
@@ -767,7 +977,7 @@ def table(durations: list[float], runs: dict[str, dict]) -> str:
     row("save-to-ready (s)", f"< {TARGET_SAVE_TO_READY_S:g}", lambda m, e: _fmt(e["save_to_ready_s"], 2)
         + _mark(e["save_to_ready_s"] is not None and e["save_to_ready_s"] < TARGET_SAVE_TO_READY_S))
     row("save pressed → standardized copy done (s)", "", lambda m, e: _fmt(e["copy_done_s"], 1)
-        if m == "isr-teleop" else "n/a (no copy)")
+        if m.startswith("isr-teleop") else "n/a (no copy)")
     row("ISR frames kept / recorded", "", lambda m, e: f"{e['isr_kept']} / {e['isr_total']}"
         if e.get("isr_kept") is not None else "—")
 
@@ -780,6 +990,21 @@ def table(durations: list[float], runs: dict[str, dict]) -> str:
     row("CPU while recording (cores: process + children)", "", cpu("cpu_recording"))
     row("CPU save → ready / copy done (cores)", "", cpu("cpu_after_save"))
     row("wall time save → ready / copy done (s)", "", lambda m, e: _fmt(e["cpu_after_save"]["wall_s"], 1))
+    def per_process(m, e):
+        cpu = e.get("process_cpu")
+        if not cpu:
+            return "—"
+        return ", ".join(f"{k} {_fmt(v, 2)}" for k, v in cpu["processes"].items())
+
+    def per_thread(m, e):
+        cpu = e.get("process_cpu")
+        if not cpu:
+            return "—"
+        top = sorted(cpu["threads"].items(), key=lambda kv: -kv[1])[:6]
+        return ", ".join(f"{k} {v:.2f}" for k, v in top)
+
+    row("CPU per process while recording (cores)", "", per_process)
+    row("daemon's busiest threads while recording (cores)", "", per_thread)
     row("other processes' CPU while recording (cores)", "", lambda m, e: _fmt(
         e["cpu_recording"]["other_processes_cores"], 2))
     row("peak RSS while recording (MB)", "", lambda m, e: _fmt(e["rss"]["peak_mb"], 0))
@@ -790,11 +1015,12 @@ def table(durations: list[float], runs: dict[str, dict]) -> str:
     row("peak RSS + children's private memory, recording + save (MB)", "", lambda m, e: _fmt(
         e["rss"].get("peak_with_children_mb"), 0))
     flat_cells = []
-    for mode in MODES:
-        if mode in runs and runs[mode]["episodes"]:
-            ok, why = rss_flat(runs[mode]["episodes"])
+    for mode in RUNS:
+        episodes = [e for e in (runs.get(mode) or {}).get("episodes", []) if "rss" in e or e.get("failed")]
+        if episodes:
+            ok, why = rss_flat(episodes)
             verdict = "unknown" if ok is None else ("flat" if ok else "NOT flat")
-            flat_cells.append(f"{MODE_TITLES[mode]}: {verdict}{_mark(ok)} ({why})")
+            flat_cells.append(f"{RUN_TITLES[mode]}: {verdict}{_mark(ok)} ({why})")
     return "\n".join(lines) + "\n\nRSS flat in episode length (target): " + "; ".join(flat_cells)
 
 
@@ -808,7 +1034,7 @@ def report(args, machine: dict, load_start, load_end, runs: dict, command: str) 
     out.append(f"Load average (1/5/15 min): at start {' / '.join(f'{v:.2f}' for v in load_start)}, "
                f"at end {' / '.join(f'{v:.2f}' for v in load_end)} (the end figure includes this benchmark)")
     others = [e["cpu_recording"]["other_processes_cores"] for r in runs.values() for e in r["episodes"]
-              if not e.get("failed") and e["cpu_recording"]["other_processes_cores"] is not None]
+              if "cpu_recording" in e and e["cpu_recording"]["other_processes_cores"] is not None]
     competing = load_start[0] > OTHER_LOAD_CORES or (others and max(others) > OTHER_LOAD_CORES)
     if competing:
         out.append("")
@@ -820,19 +1046,78 @@ def report(args, machine: dict, load_start, load_end, runs: dict, command: str) 
     out.append("")
     out.append(f"Rig: simulated (config/sim.toml), 2 cameras 640×480 at 30 Hz, "
                f"operator moving (idle {args.operator_idle_s:g} s between its demonstrations, its button presses "
-               f"ignored); {args.warmup_s:g} s warm-up episode per write path not reported. isr-teleop: h264 "
-               "streaming encode in the writer thread, ISR copy in a nice-10 child process; LeRobot default: "
-               "PNG per frame (8 image-writer threads), libsvtav1 encode in save_episode().")
+               f"ignored); {args.warmup_s:g} s warm-up episode per run not reported. isr-teleop: the daemon "
+               "process (headless, or with the TUI attached in a terminal), h264 streaming encode in its writer "
+               "thread, ISR copy in a nice-10 child process; LeRobot default: PNG per frame (8 image-writer "
+               "threads), libsvtav1 encode in save_episode().")
     if args.parallel:
         out.append("")
         out.append("**--parallel: the write paths ran at the same time and competed for the CPU; "
                    "these figures only show that the benchmark runs.**")
     out.append("")
     out.append(table(args.durations, runs))
+    estops = estop_table(runs)
+    if estops:
+        out += ["", "E-stop latency: key press in the TUI (or `ctl estop` headless) → the stop frame on the bus, "
+                    "from the daemon's own timestamp (CLOCK_MONOTONIC is shared across processes); the arm is "
+                    "reset and engaged again between trials.", "", estops]
+    if "session" in runs:
+        out += ["", session_table(runs["session"], args)]
     for mode, run in runs.items():
         if run.get("error"):
             out.append("")
-            out.append(f"**{MODE_TITLES[mode]} failed:** {run['error']}")
+            out.append(f"**{RUN_TITLES.get(mode, mode)} failed:** {run['error']}")
+    return "\n".join(out)
+
+
+def estop_table(runs: dict) -> str:
+    lines = []
+    for mode in RUNS:
+        trials = next((e["estop_latency_ms"] for e in (runs.get(mode) or {}).get("episodes", [])
+                       if "estop_latency_ms" in e), None)
+        if not trials:
+            continue
+        values = np.asarray(trials)
+        p99 = float(np.percentile(values, 99))
+        lines.append(f"| {RUN_TITLES[mode]} | {len(values)} | {np.percentile(values, 50):.2f} | {p99:.2f}"
+                     f"{_mark(p99 < TARGET_ESTOP_P99_MS)} | {values.max():.2f} |")
+    if not lines:
+        return ""
+    return "\n".join([f"| front end | trials | p50 (ms) | p99 (ms), target < {TARGET_ESTOP_P99_MS:g} | max (ms) |",
+                      "|---|---:|---:|---:|---:|", *lines])
+
+
+def session_table(run: dict, args) -> str:
+    """The synthetic operator's own session with the TUI attached: every episode, and the worst."""
+    episodes = [e for e in run.get("episodes", []) if "state" in e]
+    cpu = next((e["session_cpu"] for e in run.get("episodes", []) if "session_cpu" in e), None)
+    saved = [e for e in episodes if e["state"] == "saved" and e.get("timing")]
+    aborted = [e for e in episodes if e["state"] == "aborted"]
+    out = [f"Operator session: the synthetic operator records on its own for {args.session_s:g} s with the TUI "
+           "attached (idle 4 s between demonstrations, its buttons start and save episodes).", ""]
+    out.append("| episode | state | frames | period error p99 / max (ms) | camera repeated + skipped "
+               "(front, wrist) | note |")
+    out.append("|---:|---|---:|---:|---|---|")
+    for e in episodes:
+        t = e.get("timing") or {}
+        pe = t.get("period_error") or {}
+        rep_ = t.get("camera_repeated_frames") or {}
+        skip = t.get("camera_skipped_frames") or {}
+        cams = ", ".join(f"{rep_.get(c, 0) + skip.get(c, 0)}" for c in sorted(set(rep_) | set(skip)))
+        p99, mx = pe.get("p99_ms"), pe.get("max_ms")
+        out.append(f"| {e['number']} | {e['state']} | {e['frames']} | {_fmt(p99, 2)} / {_fmt(mx, 1)} | "
+                   f"{cams or '—'} | {e.get('message') or ''} |")
+    worst_p99 = max((e["timing"]["period_error"]["p99_ms"] for e in saved), default=None)
+    worst_max = max((e["timing"]["period_error"]["max_ms"] for e in saved), default=None)
+    worst_cam = max((e["timing"]["camera_repeated_frames"].get(c, 0) + e["timing"]["camera_skipped_frames"].get(c, 0)
+                     for e in saved for c in e["timing"]["camera_repeated_frames"]), default=None)
+    out.append("")
+    out.append(f"Session summary: {len(saved)} saved, {len(aborted)} aborted{_mark(not aborted)} (target 0); "
+               f"worst p99 {_fmt(worst_p99, 2)} ms{_mark(worst_p99 is not None and worst_p99 < TARGET_P99_MS)}, "
+               f"worst max {_fmt(worst_max, 1)} ms{_mark(worst_max is not None and worst_max < TARGET_MAX_MS)}, "
+               f"worst camera repeated + skipped per camera per episode {_fmt(worst_cam)}"
+               f"{_mark(worst_cam is not None and worst_cam <= 1)} (target ≤ 1)"
+               + (f"; CPU: " + ", ".join(f"{k} {_fmt(v, 2)}" for k, v in cpu["processes"].items()) if cpu else ""))
     return "\n".join(out)
 
 
@@ -859,6 +1144,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--quick", action="store_true", help="episodes of 5 and 10 s (overrides --durations)")
     p.add_argument("--modes", default=",".join(MODES),
                    help=f"write paths to run, comma-separated (default {','.join(MODES)})")
+    p.add_argument("--frontends", default=",".join(FRONTENDS),
+                   help="isr-teleop's front ends, each its own daemon run: headless (ctl only) and/or tui "
+                        "(the TUI attached in a terminal); default both")
+    p.add_argument("--estop-trials", type=int, default=20,
+                   help="e-stops per isr-teleop run after its episodes, key/ctl -> frame on the bus (default 20)")
+    p.add_argument("--session-s", type=float, default=0.0,
+                   help="also run an operator session of this many seconds with the TUI attached, the "
+                        "synthetic operator pressing the leader's buttons (default 0: none; 600 = 10 min)")
     p.add_argument("--warmup-s", type=float, default=3.0,
                    help="unreported warm-up episode per write path (0 = none; default 3)")
     p.add_argument("--operator-idle-s", type=float, default=1.0,
@@ -876,7 +1169,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--json", type=Path, default=None, help="also write the results as JSON here")
     p.add_argument("--from-json", type=Path, default=None,
                    help="print the report of a run saved with --json, without running anything")
-    p.add_argument("--worker", choices=MODES, help=argparse.SUPPRESS)
+    p.add_argument("--worker", help=argparse.SUPPRESS)
     p.add_argument("--worker-out", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.quick:
@@ -885,6 +1178,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     bad = [m for m in args.modes if m not in MODES]
     if bad:
         p.error(f"unknown mode(s) {bad}; choose from {MODES}")
+    args.frontends = [f.strip() for f in args.frontends.split(",") if f.strip()]
+    bad = [f for f in args.frontends if f not in FRONTENDS]
+    if bad:
+        p.error(f"unknown front end(s) {bad}; choose from {FRONTENDS}")
+    args.runs = [run for run in RUNS if run.split(":")[0] in args.modes
+                 and (":" not in run or run.split(":")[1] in args.frontends)]
+    if args.session_s > 0:
+        args.runs.append("session")
     return args
 
 
@@ -892,7 +1193,8 @@ def _worker_command(args, mode: str, workdir: Path) -> list[str]:
     return [sys.executable, str(Path(__file__).resolve()), "--worker", mode,
            "--workdir", str(workdir), "--durations", ",".join(f"{d:g}" for d in args.durations),
            "--warmup-s", str(args.warmup_s), "--operator-idle-s", str(args.operator_idle_s),
-           "--copy-timeout", str(args.copy_timeout), "--retries", str(args.retries)]
+           "--copy-timeout", str(args.copy_timeout), "--retries", str(args.retries),
+           "--estop-trials", str(args.estop_trials), "--session-s", str(args.session_s)]
 
 
 def run_workers(args, workdir: Path) -> tuple[dict[str, dict], bool]:
@@ -901,11 +1203,12 @@ def run_workers(args, workdir: Path) -> tuple[dict[str, dict], bool]:
     procs: dict[str, subprocess.Popen] = {}
     interrupted = False
     try:
-        for mode in args.modes:
-            (workdir / mode).mkdir(parents=True, exist_ok=True)
+        for mode in args.runs:
+            directory = workdir / mode.replace(":", "-")
+            directory.mkdir(parents=True, exist_ok=True)
             _log(f"{mode}: starting worker (episodes {', '.join(f'{d:g}' for d in args.durations)} s)")
             procs[mode] = subprocess.Popen(
-                [*_worker_command(args, mode, workdir / mode), "--worker-out", str(workdir / mode / "result.json")],
+                [*_worker_command(args, mode, directory), "--worker-out", str(directory / "result.json")],
                 cwd=REPO)
             if not args.parallel:
                 procs[mode].wait()
@@ -927,7 +1230,7 @@ def run_workers(args, workdir: Path) -> tuple[dict[str, dict], bool]:
     runs = {}
     for mode, proc in procs.items():
         try:
-            runs[mode] = json.loads((workdir / mode / "result.json").read_text())
+            runs[mode] = json.loads((workdir / mode.replace(":", "-") / "result.json").read_text())
         except (OSError, ValueError):
             runs[mode] = {"mode": mode, "episodes": [],
                           "error": f"worker exited with code {proc.returncode} and no results"}

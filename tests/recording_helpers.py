@@ -152,3 +152,47 @@ class DaemonRun:
         code = self.proc.wait(timeout)
         self._reader.join(5)
         return code
+
+
+class TerminalProcess:
+    """A program on a pseudo-terminal of ``cols`` x ``rows``, as in a terminal window; its output is
+    drained (a full terminal would block it). Used for the TUI by tests and the recording benchmark."""
+
+    def __init__(self, argv: list[str], *, cwd: Path, cols: int = 150, rows: int = 46, env: dict | None = None):
+        import fcntl
+        import pty
+        import struct
+        import termios
+
+        master, slave = pty.openpty()
+        fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", rows, cols, 0, 0))
+        env = dict(env or os.environ, TERM="xterm-256color", COLUMNS=str(cols), LINES=str(rows))
+        self.proc = subprocess.Popen(argv, cwd=cwd, stdin=slave, stdout=slave, stderr=slave, env=env,
+                                     start_new_session=True)
+        os.close(slave)
+        self.master = master
+        self.output = bytearray()
+        self._reader = threading.Thread(target=self._drain, daemon=True)
+        self._reader.start()
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                data = os.read(self.master, 65536)
+            except OSError:
+                return
+            if not data:
+                return
+            self.output += data
+
+    def press(self, keys: bytes) -> None:
+        os.write(self.master, keys)
+
+    def kill_with_its_terminal(self) -> None:
+        """SIGKILL to the program's process group, then its terminal closes."""
+        try:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        self.proc.wait(10)
+        os.close(self.master)

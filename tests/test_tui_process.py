@@ -6,58 +6,20 @@ a TUI started again attaches and shows them."""
 from __future__ import annotations
 
 import asyncio
-import fcntl
 import os
-import pty
-import signal
-import struct
-import subprocess
 import sys
-import termios
-import threading
 
 from app.client import DaemonClient
 from app.control import send_command, socket_is_live
 from app.tui.app import QuitDialog, TeleopApp
-from recording_helpers import REPO, load_lerobot, wait_until, write_sim_config
-
-
-class TuiInTerminal:
-    """`isr-teleop tui ARGS` on a pseudo-terminal of ``cols`` x ``rows``; its output is drained."""
-
-    def __init__(self, *args: str, cols: int = 150, rows: int = 46):
-        master, slave = pty.openpty()
-        fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", rows, cols, 0, 0))
-        env = dict(os.environ, TERM="xterm-256color", COLUMNS=str(cols), LINES=str(rows))
-        self.proc = subprocess.Popen([sys.executable, "-m", "app.cli", "tui", *args], cwd=REPO, stdin=slave,
-                                     stdout=slave, stderr=slave, env=env, start_new_session=True)
-        os.close(slave)
-        self.master = master
-        self.output = bytearray()
-        self._reader = threading.Thread(target=self._drain, daemon=True)
-        self._reader.start()
-
-    def _drain(self) -> None:
-        while True:
-            try:
-                data = os.read(self.master, 65536)
-            except OSError:
-                return
-            if not data:
-                return
-            self.output += data
-
-    def kill_with_its_terminal(self) -> None:
-        os.killpg(self.proc.pid, signal.SIGKILL)
-        self.proc.wait(10)
-        os.close(self.master)
+from recording_helpers import REPO, TerminalProcess, load_lerobot, wait_until, write_sim_config
 
 
 def test_killing_the_tui_leaves_the_recording_running_and_a_new_tui_attaches(tmp_path):
     root = tmp_path / "data"
     config_path = write_sim_config(tmp_path / "rig.toml", root, f"tui-kill-{os.getpid()}")
     socket_path = tmp_path / f"tui-kill-{os.getpid()}.sock"
-    tui = TuiInTerminal("--config", str(config_path))
+    tui = TerminalProcess([sys.executable, "-m", "app.cli", "tui", "--config", str(config_path)], cwd=REPO)
     daemon_pid = None
     try:
         wait_until(lambda: socket_path.exists() and socket_is_live(socket_path), 90, what="the daemon's socket")

@@ -54,6 +54,10 @@ from app.tui.widgets import (
 log = logging.getLogger(__name__)
 
 SNAPSHOT_INTERVAL_S = 0.1  # the screen follows the daemon at 10 Hz
+# The screen runs at a lower CPU priority than anything of the recording: on a 2-core machine a
+# redraw that takes a core at the wrong moment would otherwise delay a thread of the daemon that
+# holds the interpreter lock the control tick is waiting for. The preview process goes lower still.
+UI_NICENESS = 10
 MESSAGE_KINDS = ("message", "episode", "alert", "estop", "failed")
 
 PreviewLoader = Callable[[int], IsrPreview]
@@ -85,7 +89,7 @@ class ProcessPreviewLoader:
 
 def _lower_priority() -> None:
     with contextlib.suppress(OSError):
-        os.nice(5)
+        os.nice(5)  # on top of the screen's own UI_NICENESS, which the process inherits
 
 
 # ------------------------------------------------------------------ dialogs
@@ -714,6 +718,8 @@ def run_tui(*, socket_path: Path, attach: bool, config=None, config_path: Path |
                                      socket_path=socket_path, launched_by="tui")
             daemon = DaemonProcess(command, socket_path=socket_path,
                                    log_path=dataset_dir / "isr-teleop-daemon.log").start()
+    with contextlib.suppress(OSError):
+        os.nice(UI_NICENESS)  # after starting the daemon, which keeps the caller's priority
     client = DaemonClient(socket_path).start()
     try:
         with terminal_kept_for_textual(log_path):
