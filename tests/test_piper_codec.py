@@ -254,3 +254,133 @@ def test_parse_software_version():
     assert codec.parse_software_version("S-V1.8-8") == (1, 8, 8)
     assert codec.parse_software_version("S-V1.10-12") == (1, 10, 12)
     assert codec.parse_software_version("unknown") is None
+
+
+# --- faults ---------------------------------------------------------------------------------------------
+from drivers.piper import faults  # noqa: E402
+from drivers.piper.faults import ArmFault, ArmFaultKind, FaultKind, MotorFault  # noqa: E402
+
+
+@pytest.mark.parametrize(
+    ("status_byte", "kind"),
+    [
+        (0x41, FaultKind.UNDER_VOLTAGE),
+        (0x42, FaultKind.MOTOR_OVER_TEMPERATURE),
+        (0x44, FaultKind.OVER_CURRENT),
+        (0x48, FaultKind.DRIVER_OVER_TEMPERATURE),
+        (0x50, FaultKind.COLLISION_PROTECTION),
+        (0x60, FaultKind.DRIVER_ERROR),
+        (0xC0, FaultKind.STALLED),
+    ],
+)
+@pytest.mark.parametrize("motor", [1, 3, 6])
+def test_low_speed_status_bits_name_each_fault_and_its_motor(status_byte, kind, motor):
+    msg = codec.decode_feedback(0x260 + motor, bytes((0x01, 0xE0, 0x00, 0x19, 0x19, status_byte, 0x00, 0x00)))
+    assert msg.enabled  # bit 6 is the enable bit, not a fault
+    assert [(f.motor, f.fault, f.bit) for f in msg.faults] == [(motor, kind, None)]
+    assert msg.faults[0].description.startswith(f"motor {motor}: {kind.value}")
+
+
+def test_healthy_capture_has_no_faults():
+    assert codec.decode_feedback(0x261, hexbytes("01 e0 00 19 19 40 00 00")).faults == ()
+    assert codec.decode_feedback(0x2A1, hexbytes("01 00 01 00 00 00 00 00")).faults == ()
+    assert codec.decode_feedback(0x2A8, hexbytes("00 00 88 b8 03 e8 c0 00")).faults == ()
+
+
+def test_fault_readings_are_attached_to_the_faults_they_explain():
+    # motor 5: 24.1 V, driver 72 degC, motor 80 degC, bus 3.25 A; under-voltage, both over-temps, over-current
+    msg = codec.decode_feedback(0x265, hexbytes("00 f1 00 48 50 4f 0c b2"))
+    assert [f.description for f in msg.faults] == [
+        "motor 5: under-voltage (24.1 V)",
+        "motor 5: motor over-temperature (motor 80 °C)",
+        "motor 5: over-current (bus 3.25 A)",
+        "motor 5: driver over-temperature (driver 72 °C)",
+    ]
+
+
+@pytest.mark.parametrize(
+    ("bit", "kind"),
+    [(0, FaultKind.UNDER_VOLTAGE), (1, FaultKind.MOTOR_OVER_TEMPERATURE), (2, FaultKind.OVER_CURRENT),
+     (3, FaultKind.DRIVER_OVER_TEMPERATURE), (4, FaultKind.SENSOR_FAULT), (5, FaultKind.DRIVER_ERROR)],
+)
+def test_gripper_status_bits_are_gripper_faults(bit, kind):
+    msg = codec.decode_feedback(0x2A8, bytes((0, 0, 0x88, 0xB8, 0x03, 0xE8, 0xC0 | (1 << bit), 0)))
+    assert msg.faults == (MotorFault(faults.GRIPPER_MOTOR, kind),)
+    assert msg.faults[0].description == f"gripper: {kind.value}"
+
+
+@pytest.mark.parametrize(
+    ("code", "kind"),
+    [(0x01, ArmFaultKind.EMERGENCY_STOP), (0x02, ArmFaultKind.NO_SOLUTION), (0x03, ArmFaultKind.SINGULARITY),
+     (0x04, ArmFaultKind.TARGET_EXCEEDS_LIMIT), (0x05, ArmFaultKind.JOINT_COMMUNICATION_ERROR),
+     (0x06, ArmFaultKind.BRAKE_NOT_RELEASED), (0x07, ArmFaultKind.COLLISION), (0x08, ArmFaultKind.TEACH_OVERSPEED),
+     (0x09, ArmFaultKind.JOINT_ABNORMAL), (0x0A, ArmFaultKind.OTHER_ERROR),
+     (0x0E, ArmFaultKind.CONTROLLER_OVER_TEMPERATURE), (0x0F, ArmFaultKind.BRAKE_RESISTOR_OVER_TEMPERATURE)],
+)
+def test_arm_status_codes_are_arm_faults(code, kind):
+    msg = codec.decode_feedback(0x2A1, bytes((1, code, 1, 0, 0, 0, 0, 0)))
+    assert msg.faults == (ArmFault(kind, code),)
+    assert msg.faults[0].description == f"arm: {kind.value}"
+
+
+@pytest.mark.parametrize("code", [0x00, 0x0B, 0x0C, 0x0D])
+def test_normal_and_teach_states_are_not_faults(code):
+    assert codec.decode_feedback(0x2A1, bytes((1, code, 1, 0, 0, 0, 0, 0))).faults == ()
+
+
+def test_undocumented_arm_status_and_error_bits_are_reported_not_dropped():
+    msg = codec.decode_feedback(0x2A1, hexbytes("01 42 01 00 00 00 c0 80"))
+    assert [f.description for f in msg.faults] == [
+        "arm: unknown arm status 0x42",
+        "arm: unknown error-code bit 7 (0x2A1 bytes 6-7)",
+        "arm: unknown error-code bit 14 (0x2A1 bytes 6-7)",
+        "arm: unknown error-code bit 15 (0x2A1 bytes 6-7)",
+    ]
+
+
+def test_error_code_bits_name_the_joint():
+    msg = codec.decode_feedback(0x2A1, hexbytes("01 04 01 00 00 00 04 12"))  # J3 limit; J2, J5 comms
+    assert msg.faults == (
+        ArmFault(ArmFaultKind.TARGET_EXCEEDS_LIMIT, 4),
+        MotorFault(2, FaultKind.COMMUNICATION_ERROR),
+        MotorFault(3, FaultKind.ANGLE_LIMIT),
+        MotorFault(5, FaultKind.COMMUNICATION_ERROR),
+    )
+    assert faults.describe_faults(msg.faults) == (
+        "arm: target exceeds a joint limit; motor 2: communication error; motor 3: angle limit exceeded; "
+        "motor 5: communication error"
+    )
+
+
+def test_a_bit_the_table_does_not_name_is_reported_with_its_number(monkeypatch):
+    # All eight 0x26x bits are named today; if a position turns out wrong and is taken out of the
+    # table, that bit must still surface rather than vanish.
+    monkeypatch.delitem(faults.MOTOR_STATUS_FAULT_BITS, 7)
+    msg = codec.decode_feedback(0x264, hexbytes("01 e0 00 19 19 c0 00 00"))
+    assert msg.faults == (MotorFault(4, FaultKind.UNKNOWN_BIT, bit=7),)
+    assert msg.faults[0].description == "motor 4: unknown fault bit 7"
+    assert faults.describe_faults([]) is None
+
+
+def test_status_bit_builders_invert_the_decoders():
+    for bit, kind in faults.MOTOR_STATUS_FAULT_BITS.items():
+        assert faults.motor_status_bits(kind, enabled=True) == 0x40 | (1 << bit)
+    for bit, kind in faults.GRIPPER_STATUS_FAULT_BITS.items():
+        assert faults.gripper_status_bits(kind) == 1 << bit
+    with pytest.raises(ValueError, match="no bit in the 0x26x status byte"):
+        faults.motor_status_bits(FaultKind.SENSOR_FAULT)
+
+
+# --- installation position ---------------------------------------------------------------------------------
+@pytest.mark.parametrize(("name", "byte"), [("not_set", 0), ("horizontal", 1), ("left_side", 2), ("right_side", 3)])
+def test_installation_position_is_mode_frame_byte_5(name, byte):
+    command = ModeCommand(1, 1, 0, 0, install_pos=codec.INSTALL_POSITIONS[name])
+    assert codec.encode(command) == (0x151, bytes((1, 1, 0, 0, 0, byte, 0, 0)))
+    assert codec.decode_command(0x151, bytes((1, 1, 0, 0, 0, byte, 0, 0))) == command
+
+
+def test_installation_position_outside_0_to_3_is_refused():
+    with pytest.raises(PiperCodecError, match="install_pos"):
+        codec.encode(ModeCommand(install_pos=4))
+    with pytest.raises(PiperCodecError, match="installation byte"):
+        codec.decode_command(0x151, hexbytes("01 01 64 00 00 04 00 00"))

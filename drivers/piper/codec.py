@@ -23,6 +23,8 @@ from dataclasses import dataclass
 from functools import lru_cache
 from typing import ClassVar, Iterable, Sequence, Union
 
+from . import faults as _faults
+
 
 class PiperCodecError(ValueError):
     """A frame with a known ID whose payload cannot be a valid message (length or field value)."""
@@ -68,6 +70,17 @@ MOVE_MODE_MIT = 0x04
 # 0x151 byte 3
 MIT_FLAG_POSITION_VELOCITY = 0x00
 MIT_FLAG_MIT = 0xAD
+# 0x151 byte 5 (fw >= V1.5-2): installation position; 0 leaves the stored setting unchanged
+INSTALL_POS_NOT_SET = 0x00
+INSTALL_POS_HORIZONTAL = 0x01  # upright on a horizontal surface
+INSTALL_POS_LEFT_SIDE = 0x02
+INSTALL_POS_RIGHT_SIDE = 0x03
+INSTALL_POSITIONS = {
+    "not_set": INSTALL_POS_NOT_SET,
+    "horizontal": INSTALL_POS_HORIZONTAL,
+    "left_side": INSTALL_POS_LEFT_SIDE,
+    "right_side": INSTALL_POS_RIGHT_SIDE,
+}
 
 # 0x159 byte 6
 GRIPPER_DISABLE = 0x00
@@ -170,7 +183,7 @@ class ModeCommand:
     speed_percent: int = 100
     mit_flag: int = MIT_FLAG_POSITION_VELOCITY
     dwell_s: int = 0
-    install_pos: int = 0  # 0 = leave unchanged
+    install_pos: int = INSTALL_POS_NOT_SET
     GROUP: ClassVar[str] = "control"
 
     def base_id(self) -> int:
@@ -179,6 +192,8 @@ class ModeCommand:
     def payload(self) -> bytes:
         if not 0 <= self.speed_percent <= 100:
             raise PiperCodecError(f"speed_percent {self.speed_percent} outside 0..100")
+        if self.install_pos not in INSTALL_POSITIONS.values():
+            raise PiperCodecError(f"install_pos {self.install_pos:#x} is not one of 0x00..0x03")
         return _pack(
             _S_MODE, self.ctrl_mode, self.move_mode, self.speed_percent, self.mit_flag, self.dwell_s, self.install_pos
         )
@@ -317,7 +332,12 @@ class ArmStatus:
 
     @property
     def comm_error_mask(self) -> int:
+        """Bit i set: joint i+1 reports a communication error."""
         return self.err_code & 0x3F
+
+    @property
+    def faults(self) -> tuple[_faults.Fault, ...]:
+        return _faults.arm_status_faults(self.arm_status, self.err_code)
 
 
 @dataclass(frozen=True, slots=True)
@@ -356,7 +376,7 @@ class JointFeedbackFrame:
 
 @dataclass(frozen=True, slots=True)
 class GripperFeedback:
-    """0x2A8: stroke (um), effort (0.001 N*m), status bits (bit 6 enabled, bit 7 homed), unit flag."""
+    """0x2A8: stroke (um), effort (0.001 N*m), status bits (0-5 faults, 6 enabled, 7 homed), unit flag."""
 
     stroke_um: int
     effort_mnm: int = 0
@@ -373,6 +393,10 @@ class GripperFeedback:
     @property
     def enabled(self) -> bool:
         return bool(self.status_bits & STATUS_BIT_ENABLED)
+
+    @property
+    def faults(self) -> tuple[_faults.MotorFault, ...]:
+        return _faults.gripper_faults(self.status_bits)
 
 
 @dataclass(frozen=True, slots=True)
@@ -395,7 +419,7 @@ class MotorHighSpeed:
 
 @dataclass(frozen=True, slots=True)
 class MotorLowSpeed:
-    """0x260 + motor: voltage (0.1 V), driver/motor temperature (deg C), status bits, bus current (mA)."""
+    """0x260 + motor: voltage (0.1 V), driver/motor temperature (deg C), status bits (see `faults`), bus current (mA)."""
 
     motor: int  # 1..6
     voltage_dv: int = 480
@@ -417,6 +441,17 @@ class MotorLowSpeed:
     @property
     def enabled(self) -> bool:
         return bool(self.status_bits & STATUS_BIT_ENABLED)
+
+    @property
+    def faults(self) -> tuple[_faults.MotorFault, ...]:
+        return _faults.motor_faults(
+            self.motor,
+            self.status_bits,
+            voltage_v=self.voltage_dv / 10,
+            driver_temp_c=self.driver_temp_c,
+            motor_temp_c=self.motor_temp_c,
+            bus_current_a=self.bus_current_ma / 1000,
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -564,6 +599,8 @@ def decode_command(arbitration_id: int, data: bytes | bytearray, *, control_offs
         ctrl, move, speed, mit, dwell, install = _S_MODE.unpack(data)
         if speed > 100:
             raise PiperCodecError(f"mode frame speed {speed}% above 100")
+        if install not in INSTALL_POSITIONS.values():
+            raise PiperCodecError(f"mode frame installation byte {install:#04x} is not one of 0x00..0x03")
         return ModeCommand(ctrl, move, speed, mit, dwell, install)
     if base == ID_GRIPPER_CMD:
         stroke, effort, code, zero = _S_GRIPPER_CMD.unpack(data)
