@@ -9,8 +9,12 @@ joint limits raises arm_status 4 with the joint's bit in 0x2A1 byte 6 and the jo
 limit; 0x150 01 latches an e-stop (motion stops, then a slow damped descent; targets ignored) and
 0x150 02 resets (ctrl_mode 0, all motors disabled, gravity-loaded joints fall toward rest).
 
-Faults for tests and demos: `inject("silence", seconds=...)`, `inject("error_frames", count=...)`,
-`inject("stuck_motor", motor=...)`, `inject("clear")`.
+Faults for tests and demos (see `SimPiper.inject`): bus faults (`silence`, `error_frames`), a
+motor that refuses to enable (`stuck_motor`), and the arm's own fault reports, each sent in the
+bytes the real arm uses: per-motor status bits and readings in 0x261-0x266 (`motor_fault`,
+`motor_reading`), gripper status bits in 0x2A8 (`gripper_fault`), and the 0x2A1 status code and
+error-code bits (`arm_status`, `error_code`). The reported faults have no physical effect on the
+simulated joints; `clear` removes every injected fault.
 
 python-can's virtual bus only links buses in the same process, so the simulator and the driver
 live in one process.
@@ -28,7 +32,7 @@ from typing import Sequence
 import can
 import numpy as np
 
-from drivers.piper import codec
+from drivers.piper import codec, faults
 from drivers.piper.codec import (
     FirmwareQuery,
     GripperCommand,
@@ -42,7 +46,20 @@ from drivers.piper.codec import (
 )
 from drivers.piper.limits import GRIPPER_MAX_M, JOINT_LIMITS_RAD
 
-FAULTS = ("silence", "error_frames", "stuck_motor", "clear")
+FAULTS = (
+    "silence",
+    "error_frames",
+    "stuck_motor",
+    "motor_fault",
+    "motor_reading",
+    "gripper_fault",
+    "arm_status",
+    "error_code",
+    "clear",
+)
+
+# What a healthy motor reports in 0x261-0x266 (the real capture: 48.0 V, 25 °C, 25 °C, 0 A).
+_DEFAULT_READING = (480, 25, 25, 0)  # voltage 0.1 V, driver °C, motor °C, bus current mA
 
 # Joints that gravity pulls toward the folded rest pose when they lose power (shoulder, elbow).
 _GRAVITY_JOINTS = (1, 2)
@@ -80,6 +97,59 @@ def flange_pose(joints_rad: Sequence[float]) -> tuple[float, float, float, float
     return float(t[0, 3]), float(t[1, 3]), float(t[2, 3]), roll, pitch, yaw
 
 
+def _motor_number(kwargs: dict, fault: str) -> int:
+    motor = int(kwargs["motor"])
+    if not 1 <= motor <= 6:
+        raise ValueError(f"{fault}: motor {motor} is not 1..6")
+    return motor
+
+
+def _fault_kind(value: object) -> faults.FaultKind:
+    if isinstance(value, faults.FaultKind):
+        return value
+    text = str(value).strip()
+    for kind in faults.FaultKind:
+        if text.lower() in (kind.value, kind.name.lower()):
+            return kind
+    raise ValueError(f"unknown fault kind {value!r}; one of {', '.join(k.value for k in faults.FaultKind)}")
+
+
+def _status_bit(kwargs: dict, table: dict[int, faults.FaultKind], fault: str) -> int:
+    """The status-byte bit for `fault=` (a FaultKind, named through `table`) or a raw `bit=` 0..7."""
+    if "bit" in kwargs:
+        bit = int(kwargs["bit"])
+        if not 0 <= bit <= 7:
+            raise ValueError(f"{fault}: bit {bit} is not 0..7")
+        return 1 << bit
+    kind = _fault_kind(kwargs["fault"])
+    for bit, named in table.items():
+        if named is kind:
+            return 1 << bit
+    raise ValueError(f"{fault}: {kind.value!r} has no bit here; one of {', '.join(k.value for k in table.values())}")
+
+
+def _reading(current: list[int], kwargs: dict) -> list[int]:
+    """New 0x26x readings (wire units) from the given keyword values, range-checked for their fields."""
+    voltage_dv, driver_c, motor_c, bus_ma = current
+    if "voltage_v" in kwargs:
+        voltage_dv = int(round(float(kwargs["voltage_v"]) * 10))
+    if "driver_temp_c" in kwargs:
+        driver_c = int(round(float(kwargs["driver_temp_c"])))
+    if "motor_temp_c" in kwargs:
+        motor_c = int(round(float(kwargs["motor_temp_c"])))
+    if "bus_current_a" in kwargs:
+        bus_ma = int(round(float(kwargs["bus_current_a"]) * 1000))
+    for name, value, lo, hi in (
+        ("voltage_v", voltage_dv, 0, 0xFFFF),
+        ("driver_temp_c", driver_c, -(2**15), 2**15 - 1),
+        ("motor_temp_c", motor_c, -128, 127),
+        ("bus_current_a", bus_ma, 0, 0xFFFF),
+    ):
+        if not lo <= value <= hi:
+            raise ValueError(f"motor_reading: {name} out of range for its wire field ({value} not in {lo}..{hi})")
+    return [voltage_dv, driver_c, motor_c, bus_ma]
+
+
 def _per_joint(value: float | Sequence[float], name: str) -> list[float]:
     values = [float(value)] * 6 if np.isscalar(value) else [float(v) for v in value]  # type: ignore[union-attr]
     if len(values) != 6 or not all(math.isfinite(v) and v > 0 for v in values):
@@ -102,6 +172,7 @@ class SimPiperStatus:
     arm_status: int
     estopped: bool
     limit_mask: int  # joints whose last target was outside the limits
+    installation_pos: int = codec.INSTALL_POS_NOT_SET  # last non-zero 0x151 byte 5 received
 
 
 @dataclass(frozen=True)
@@ -208,6 +279,8 @@ class SimPiper:
         self._limit_mask = 0
         self._silence_until = -math.inf
         self._pending_error_frames = 0
+        self._install_pos = codec.INSTALL_POS_NOT_SET
+        self._clear_reported_faults()
         self._counts = dict.fromkeys(
             (
                 "ticks",
@@ -311,6 +384,7 @@ class SimPiper:
                 arm_status=self._arm_status(),
                 estopped=self._estop,
                 limit_mask=self._limit_mask,
+                installation_pos=self._install_pos,
             )
 
     def stats(self) -> SimPiperStats:
@@ -319,23 +393,62 @@ class SimPiper:
             return SimPiperStats(**self._counts, stream_cpu_s=self._stream_cpu_s, stream_wall_s=max(wall, 0.0))
 
     # --- faults ---------------------------------------------------------------------------------------
-    def inject(self, fault: str, **kwargs: object) -> None:
-        """silence(seconds) | error_frames(count) | stuck_motor(motor 1..6) | clear."""
+    def _clear_reported_faults(self) -> None:
+        self._motor_fault_bits = [0] * 6  # OR-ed into 0x26x byte 5
+        self._motor_readings = [list(_DEFAULT_READING) for _ in range(6)]
+        self._gripper_fault_bits = 0  # OR-ed into 0x2A8 byte 6
+        self._arm_status_override: int | None = None  # replaces 0x2A1 byte 1
+        self._error_code_bits = 0  # OR-ed into 0x2A1 bytes 6-7
+
+    def inject(self, fault: str, /, **kwargs: object) -> None:
+        """Inject a fault; it lasts until `inject("clear")`.
+
+        * ``silence(seconds=1.0)``: no feedback frames for that long;
+        * ``error_frames(count=1)``: CAN error frames on the bus;
+        * ``stuck_motor(motor)``: motor 1..6 refuses to enable (and drops out if enabled);
+        * ``motor_fault(motor, fault=FaultKind | its value | its name)`` or ``motor_fault(motor, bit=N)``:
+          set that bit in the motor's 0x26x status byte;
+        * ``motor_reading(motor, voltage_v=, driver_temp_c=, motor_temp_c=, bus_current_a=)``: what the
+          motor's 0x26x frame reports (any subset);
+        * ``gripper_fault(fault=...)`` or ``gripper_fault(bit=N)``: set that bit in 0x2A8 byte 6;
+        * ``arm_status(code)``: 0x2A1 byte 1 reads `code` (e.g. 0x07 collision) instead of the
+          simulated state;
+        * ``error_code(bits)``: OR `bits` into the 0x2A1 bytes 6-7 error code (high byte: J1..J6
+          angle limit, low byte: J1..J6 communication error);
+        * ``clear``: all of the above off.
+        """
         with self._lock:
             if fault == "silence":
                 self._silence_until = time.monotonic() + float(kwargs.get("seconds", 1.0))  # type: ignore[arg-type]
             elif fault == "error_frames":
                 self._pending_error_frames += int(kwargs.get("count", 1))  # type: ignore[call-overload]
             elif fault == "stuck_motor":
-                motor = int(kwargs["motor"])  # type: ignore[call-overload]
-                if not 1 <= motor <= 6:
-                    raise ValueError(f"stuck_motor: motor {motor} is not 1..6")
+                motor = _motor_number(kwargs, fault)
                 self._stuck.add(motor - 1)
                 self._set_enabled(motor - 1, False)
+            elif fault == "motor_fault":
+                motor = _motor_number(kwargs, fault)
+                self._motor_fault_bits[motor - 1] |= _status_bit(kwargs, faults.MOTOR_STATUS_FAULT_BITS, fault)
+            elif fault == "motor_reading":
+                motor = _motor_number(kwargs, fault)
+                self._motor_readings[motor - 1] = _reading(self._motor_readings[motor - 1], kwargs)
+            elif fault == "gripper_fault":
+                self._gripper_fault_bits |= _status_bit(kwargs, faults.GRIPPER_STATUS_FAULT_BITS, fault)
+            elif fault == "arm_status":
+                code = int(kwargs["code"])  # type: ignore[call-overload]
+                if not 0 <= code <= 0xFF:
+                    raise ValueError(f"arm_status: code {code} does not fit in a byte")
+                self._arm_status_override = code
+            elif fault == "error_code":
+                bits = int(kwargs["bits"])  # type: ignore[call-overload]
+                if not 0 <= bits <= 0xFFFF:
+                    raise ValueError(f"error_code: bits {bits:#x} do not fit in 16 bits")
+                self._error_code_bits |= bits
             elif fault == "clear":
                 self._stuck.clear()
                 self._silence_until = -math.inf
                 self._pending_error_frames = 0
+                self._clear_reported_faults()
             else:
                 raise ValueError(f"unknown fault {fault!r}; one of {', '.join(FAULTS)}")
 
@@ -401,6 +514,8 @@ class SimPiper:
             self._move_mode = command.move_mode
             self._speed_percent = command.speed_percent
             self._mit_flag = command.mit_flag
+            if command.install_pos != codec.INSTALL_POS_NOT_SET:
+                self._install_pos = command.install_pos
         elif isinstance(command, GripperCommand):
             if self._estop:
                 self._counts["ignored_motion_commands"] += 1
@@ -454,6 +569,8 @@ class SimPiper:
         return sum(1 << i for i in range(6) if self._enabled[i])
 
     def _arm_status(self) -> int:
+        if self._arm_status_override is not None:
+            return self._arm_status_override
         if self._estop:
             return codec.ARM_STATUS_ESTOP
         if self._limit_mask:
@@ -526,7 +643,7 @@ class SimPiper:
             0,
             1 if moving else 0,
             0,
-            (self._limit_mask & 0x3F) << 8,
+            ((self._limit_mask & 0x3F) << 8) | self._error_code_bits,
         )
         key = tuple(joints_mdeg)
         if key != self._pose_cache_key:
@@ -544,7 +661,9 @@ class SimPiper:
         for i in range(3):
             pack(">ii", self._f_pose[i].data, 0, pose[2 * i], pose[2 * i + 1])
             pack(">ii", self._f_joints[i].data, 0, joints_mdeg[2 * i], joints_mdeg[2 * i + 1])
-        gripper_status = codec.STATUS_BIT_HOMED | (codec.STATUS_BIT_ENABLED if self._gripper_enabled else 0)
+        gripper_status = (
+            codec.STATUS_BIT_HOMED | (codec.STATUS_BIT_ENABLED if self._gripper_enabled else 0) | self._gripper_fault_bits
+        )
         effort = self._gripper_effort_mnm if self._gripper_enabled else 0
         pack(">ihBB", self._f_gripper.data, 0, codec.m_to_um(self._gripper), effort, gripper_status, 0)
         for j in range(6):
@@ -552,8 +671,9 @@ class SimPiper:
         frames = self._fast_frames
         if slow:
             for j in range(6):
-                bits = codec.STATUS_BIT_ENABLED if self._enabled[j] else 0
-                pack(">HhbBH", self._f_low[j].data, 0, 480, 25, 25, bits, 0)
+                bits = (codec.STATUS_BIT_ENABLED if self._enabled[j] else 0) | self._motor_fault_bits[j]
+                voltage_dv, driver_c, motor_c, bus_ma = self._motor_readings[j]
+                pack(">HhbBH", self._f_low[j].data, 0, voltage_dv, driver_c, motor_c, bits, bus_ma)
             frames = frames + self._f_low
         errors, self._pending_error_frames = self._pending_error_frames, 0
         return frames, errors

@@ -442,3 +442,230 @@ def test_mit_mode_sends_the_js_follower_mode_frame():
             notifier.stop()
     assert seen[0] == bytes.fromhex("01 01 28 AD 00 00 00 00")
     assert sim.status().speed_percent == 40
+
+
+# --- fault reports ------------------------------------------------------------------------------------
+from contextlib import contextmanager  # noqa: E402
+
+from drivers.piper import ArmFault, ArmFaultKind, FaultKind, MotorFault  # noqa: E402
+from drivers.piper.faults import GRIPPER_STATUS_FAULT_BITS, MOTOR_STATUS_FAULT_BITS  # noqa: E402
+
+
+def test_each_injected_motor_fault_is_decoded_and_names_its_motor(rig):
+    sim, piper = rig
+    for i, kind in enumerate(MOTOR_STATUS_FAULT_BITS.values()):
+        motor = i % 6 + 1
+        sim.inject("motor_fault", motor=motor, fault=kind)
+        state = piper.wait_for_state(lambda s: s.has_fault, 1.0)
+        assert state is not None, kind
+        assert state.motors[motor - 1].faults == (MotorFault(motor, kind, detail=state.motors[motor - 1].faults[0].detail),)
+        assert state.active_faults == state.motors[motor - 1].faults
+        assert state.fault_summary.startswith(f"motor {motor}: {kind.value}")
+        assert all(not m.faults for m in state.motors if m.motor != motor)
+        sim.inject("clear")
+        assert piper.wait_for_state(lambda s: not s.has_fault, 1.0) is not None
+    assert piper.state().fault_summary is None
+
+
+def test_fault_message_names_every_fault_with_motor_and_reading(rig):
+    sim, piper = rig
+    sim.inject("motor_fault", motor=3, fault="collision protection")
+    sim.inject("motor_reading", motor=5, driver_temp_c=72, motor_temp_c=41, voltage_v=47.5, bus_current_a=1.25)
+    sim.inject("motor_fault", motor=5, fault=FaultKind.DRIVER_OVER_TEMPERATURE)
+    state = piper.wait_for_state(lambda s: s.motors[2].faults and s.motors[4].faults, 1.0)
+    assert state.fault_summary == "motor 3: collision protection; motor 5: driver over-temperature (driver 72 °C)"
+    motor_5 = state.motors[4]
+    assert (motor_5.voltage_v, motor_5.driver_temp_c, motor_5.motor_temp_c, motor_5.bus_current_a) == (47.5, 72, 41, 1.25)
+    assert motor_5.status_bits == 1 << 3  # not enabled; driver over-temperature
+    assert motor_5.age_s < 0.2 and motor_5.current_a == 0.0
+
+
+def test_motor_status_reports_the_healthy_readings(rig):
+    sim, piper = rig
+    piper.enable()
+    state = piper.wait_for_state(lambda s: all(m.enabled for m in s.motors), 1.0)
+    assert [m.motor for m in state.motors] == [1, 2, 3, 4, 5, 6]
+    for m in state.motors:
+        assert (m.voltage_v, m.driver_temp_c, m.motor_temp_c, m.bus_current_a) == (48.0, 25, 25, 0.0)
+        assert m.status_bits == 0x40 and m.faults == ()
+    assert not state.has_fault and state.active_faults == ()
+
+
+def test_each_injected_gripper_fault_is_decoded(rig):
+    sim, piper = rig
+    for kind in GRIPPER_STATUS_FAULT_BITS.values():
+        sim.inject("gripper_fault", fault=kind.name)
+        state = piper.wait_for_state(lambda s: s.gripper_faults, 1.0)
+        assert state.gripper_faults == (MotorFault(7, kind),)
+        assert state.fault_summary == f"gripper: {kind.value}"
+        sim.inject("clear")
+        assert piper.wait_for_state(lambda s: not s.has_fault, 1.0) is not None
+
+
+def test_injected_arm_status_and_error_code_are_decoded(rig):
+    sim, piper = rig
+    sim.inject("arm_status", code=0x07)
+    state = piper.wait_for_state(lambda s: s.arm_faults, 1.0)
+    assert state.arm_faults == (ArmFault(ArmFaultKind.COLLISION, 7),) and state.fault_summary == "arm: collision"
+    sim.inject("error_code", bits=(1 << (8 + 2)) | (1 << 4))  # J3 angle limit, J5 communication error
+    state = piper.wait_for_state(lambda s: len(s.arm_faults) == 3, 1.0)
+    assert state.limit_error_mask == 0b000100 and state.comm_error_mask == 0b010000
+    assert state.fault_summary == "arm: collision; motor 3: angle limit exceeded; motor 5: communication error"
+    sim.inject("clear")
+    sim.inject("arm_status", code=0x42)
+    sim.inject("error_code", bits=0x8000)
+    state = piper.wait_for_state(lambda s: s.arm_status == 0x42 and s.error_bits == 0x8000, 1.0)
+    assert state.fault_summary == "arm: unknown arm status 0x42; arm: unknown error-code bit 15 (0x2A1 bytes 6-7)"
+
+
+def test_raw_unknown_bit_injection_sends_that_bit(rig):
+    sim, piper = rig
+    sim.inject("motor_fault", motor=2, bit=7)
+    state = piper.wait_for_state(lambda s: s.motors[1].faults, 1.0)
+    assert state.motors[1].status_bits == 0x80 and state.motors[1].faults == (MotorFault(2, FaultKind.STALLED),)
+    with pytest.raises(ValueError, match="no bit here"):
+        sim.inject("motor_fault", motor=2, fault=FaultKind.SENSOR_FAULT)
+    with pytest.raises(ValueError, match="motor 7 is not 1..6"):
+        sim.inject("motor_fault", motor=7, fault=FaultKind.STALLED)
+
+
+# --- gripper control byte ----------------------------------------------------------------------------------
+@contextmanager
+def captured_frames(channel: str):
+    """Every frame seen on the channel by a third node, in bus order: a list of (id, bytes)."""
+    frames: list[tuple[int, bytes]] = []
+    with can.Bus(interface="virtual", channel=channel) as spy:
+        notifier = can.Notifier(spy, [lambda m: frames.append((m.arbitration_id, bytes(m.data)))])
+        try:
+            yield frames
+        finally:
+            notifier.stop()
+
+
+def gripper_codes(frames: list[tuple[int, bytes]]) -> list[int]:
+    return [data[6] for arbitration_id, data in list(frames) if arbitration_id == codec.ID_GRIPPER_CMD]
+
+
+def count_id(frames: list[tuple[int, bytes]], arbitration_id: int) -> int:
+    return sum(1 for i, _ in list(frames) if i == arbitration_id)
+
+
+def test_no_gripper_frame_before_enable_and_after_disable():
+    channel = unique_channel("gripper-code")
+    with SimPiper(channel=channel), captured_frames(channel) as frames, Piper(make_config(channel)) as piper:
+        for _ in range(3):
+            piper.command(np.zeros(6), 0.03)
+            assert piper.last_command().gripper_sent is False
+        assert wait_until(lambda: count_id(frames, 0x157) == 3)
+        assert gripper_codes(frames) == []
+        piper.enable()  # 0x471 07 02 also enables the (simulated) gripper, so no clear is needed
+        piper.command(np.zeros(6), 0.03)
+        assert piper.last_command().gripper_sent is True
+        assert wait_until(lambda: count_id(frames, 0x157) == 4)
+        codes = gripper_codes(frames)
+        assert codes and set(codes) == {codec.GRIPPER_ENABLE}
+        piper.disable()
+        piper.command(np.zeros(6), 0.03)
+        assert wait_until(lambda: count_id(frames, 0x157) == 5)
+        assert gripper_codes(frames) == codes and piper.last_command().gripper_sent is False
+
+
+def test_enable_clears_a_faulty_gripper_first_like_the_vendor_demo(rig):
+    sim, piper = rig
+    sim.inject("gripper_fault", fault=FaultKind.DRIVER_ERROR)
+    assert piper.wait_for_state(lambda s: s.gripper_faults, 1.0) is not None
+    with captured_frames(sim.channel) as frames:
+        piper.enable()
+        piper.command(np.zeros(6), 0.0)
+        assert wait_until(lambda: count_id(frames, 0x157) == 1)
+    codes = gripper_codes(frames)
+    assert codes[0] == codec.GRIPPER_DISABLE_CLEAR and set(codes[1:]) == {codec.GRIPPER_ENABLE}
+
+
+def test_commands_before_enable_leave_a_gripper_enabled_elsewhere_on(rig):
+    sim, piper = rig
+    with can.Bus(interface="virtual", channel=sim.channel) as other_host:
+        arbitration_id, data = codec.encode(codec.ModeCommand())
+        other_host.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
+        arbitration_id, data = codec.encode(codec.GripperCommand(20_000, 1000, codec.GRIPPER_ENABLE))
+        other_host.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
+    assert piper.wait_for_state(lambda s: s.gripper_enabled, 1.0) is not None
+    received = sim.stats().commands_received
+    for _ in range(5):
+        piper.command(np.zeros(6), 0.0)
+    assert wait_until(lambda: sim.stats().commands_received >= received + 5 * 4)  # mode + 3 joint frames each
+    assert sim.status().gripper_enabled
+    sent = piper.last_command().t_monotonic
+    assert piper.wait_for_state(lambda s: s.t_monotonic > sent and s.gripper_enabled, 1.0)
+
+
+def test_enable_leaves_an_already_enabled_gripper_on():
+    channel = unique_channel("gripper-on")
+    with SimPiper(channel=channel) as sim, Piper(make_config(channel)) as piper:
+        with can.Bus(interface="virtual", channel=channel) as other_host:
+            for message in (codec.ModeCommand(), codec.GripperCommand(20_000, 1000, codec.GRIPPER_ENABLE)):
+                arbitration_id, data = codec.encode(message)
+                other_host.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
+        assert piper.wait_for_state(lambda s: s.gripper_enabled, 1.0) is not None
+        with captured_frames(channel) as frames:
+            piper.enable()
+            piper.command(np.zeros(6), 0.02)
+            assert wait_until(lambda: count_id(frames, 0x157) == 1)
+        assert set(gripper_codes(frames)) == {codec.GRIPPER_ENABLE}
+        assert sim.status().gripper_enabled
+
+
+def test_estop_and_recover_never_send_the_gripper_disable_code(rig):
+    sim, piper = rig
+    with captured_frames(sim.channel) as frames:
+        piper.enable()
+        hold_and_reach(piper, START_POSE)
+        piper.emergency_stop()
+        piper.command(START_POSE, 0.0)
+        piper.recover()
+        before = count_id(frames, 0x157)
+        piper.command(piper.state().joints_rad, 0.0)
+        assert wait_until(lambda: count_id(frames, 0x157) > before)
+    assert codec.GRIPPER_DISABLE not in gripper_codes(frames)
+    # After the reset (0x150 02) the gripper is off with the joints: no gripper frame until enable() runs.
+    reset_at = next(i for i, (a, d) in enumerate(frames) if a == 0x150 and d[0] == codec.ESTOP_RESUME)
+    enable_at = next(i for i, (a, d) in enumerate(frames) if i > reset_at and a == 0x471 and d[1] == 0x02)
+    assert all(a != 0x159 for a, _ in frames[reset_at:enable_at])
+    assert piper.state().gripper_enabled
+
+
+# --- configuration: speed and installation position -------------------------------------------------------------
+@pytest.mark.parametrize("speed", [0, 101, -1, 50.0, True])
+def test_speed_percent_must_be_an_integer_1_to_100(speed):
+    with pytest.raises(ValueError, match=r"PiperConfig.speed_percent = .*: an integer 1..100"):
+        PiperConfig(speed_percent=speed)
+
+
+def test_installation_position_is_validated_with_the_allowed_values():
+    with pytest.raises(ValueError, match="'not_set', 'horizontal', 'left_side', 'right_side'"):
+        PiperConfig(installation_position="upside_down")
+    assert PiperConfig().installation_position == "not_set"
+
+
+def test_speed_goes_out_in_every_mode_frame_and_installation_once_per_enable():
+    channel = unique_channel("install")
+    with SimPiper(channel=channel) as sim, captured_frames(channel) as frames:
+        with Piper(make_config(channel, speed_percent=50, installation_position="left_side")) as piper:
+            piper.enable()
+            for _ in range(3):
+                piper.command(np.zeros(6), 0.0)
+            assert wait_until(lambda: count_id(frames, 0x157) == 3)
+    modes = [data for arbitration_id, data in frames if arbitration_id == 0x151]
+    assert modes[0] == bytes.fromhex("01 01 32 00 00 02 00 00")  # ahead of the enable frames
+    assert modes[1:] == [bytes.fromhex("01 01 32 00 00 00 00 00")] * 3
+    assert sim.status().installation_pos == codec.INSTALL_POS_LEFT_SIDE and sim.status().speed_percent == 50
+
+
+def test_installation_not_set_sends_no_extra_mode_frame():
+    channel = unique_channel("install-none")
+    with SimPiper(channel=channel) as sim, captured_frames(channel) as frames:
+        with Piper(make_config(channel)) as piper:
+            piper.enable()
+            assert piper.send_installation_position() is False
+    assert count_id(frames, 0x151) == 0
+    assert sim.status().installation_pos == codec.INSTALL_POS_NOT_SET

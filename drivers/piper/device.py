@@ -28,6 +28,7 @@ import can
 import numpy as np
 
 from . import codec
+from .faults import Fault, MotorFault, describe_faults
 from .codec import (
     ArmStatus,
     EndPoseFrame,
@@ -91,8 +92,13 @@ class PiperConfig:
     interface: str = "socketcan"
     channel: str = "can0"
     bitrate: int = 1_000_000  # fixed by the arm; only passed to real interfaces
-    speed_percent: int = 100  # 0x151 byte 2
+    # 0x151 byte 2 in every command cycle: % of the joints' maximum speed (1..100; ignored in MIT/JS
+    # mode). The piper_sdk joint-streaming demos send 100.
+    speed_percent: int = 100
     mit_mode: bool = False  # False: `01 01 SS 00` position-velocity; True: `01 01 SS AD` JS follower mode
+    # 0x151 byte 5 (fw >= V1.5-2), sent once per enable(): "not_set" (0x00, the arm keeps its stored
+    # setting, as piper_sdk's default), "horizontal" (0x01), "left_side" (0x02), "right_side" (0x03).
+    installation_position: str = "not_set"
     feedback_timeout_s: float = 0.1  # no joint feedback within this age -> state is stale
     enable_timeout_s: float = 2.0
     gripper_effort_nm: float = 1.0
@@ -118,7 +124,18 @@ class PiperConfig:
 
         need(isinstance(self.interface, str) and bool(self.interface), "interface", self.interface, "a python-can interface name")
         need(self.bitrate == 1_000_000, "bitrate", self.bitrate, "the Piper only runs at 1000000 bit/s")
-        need(isinstance(self.speed_percent, int) and 0 <= self.speed_percent <= 100, "speed_percent", self.speed_percent, "an integer 0..100")
+        need(
+            isinstance(self.speed_percent, int) and not isinstance(self.speed_percent, bool) and 1 <= self.speed_percent <= 100,
+            "speed_percent",
+            self.speed_percent,
+            "an integer 1..100 (% of maximum joint speed; 0 would stop the arm)",
+        )
+        need(
+            self.installation_position in codec.INSTALL_POSITIONS,
+            "installation_position",
+            self.installation_position,
+            "one of " + ", ".join(f"{name!r}" for name in codec.INSTALL_POSITIONS),
+        )
         for key in ("feedback_timeout_s", "enable_timeout_s", "firmware_timeout_s", "enable_retry_period_s", "send_timeout_s", "rate_window_s"):
             value = getattr(self, key)
             need(isinstance(value, (int, float)) and math.isfinite(value) and value > 0, key, value, "a finite number > 0")
@@ -128,6 +145,26 @@ class PiperConfig:
         need(self.feedback_id_offset in codec.ALLOWED_ID_OFFSETS, "feedback_id_offset", self.feedback_id_offset, "0x00, 0x10 or 0x20")
         need(self.control_id_offset in codec.ALLOWED_ID_OFFSETS, "control_id_offset", self.control_id_offset, "0x00, 0x10 or 0x20")
         object.__setattr__(self, "joint_limits_rad", validate_joint_limits(self.joint_limits_rad))
+
+
+@dataclass(frozen=True)
+class MotorStatus:
+    """Joint motor 1..6 as its driver reports it (0x261-0x266, current from 0x251-0x256).
+
+    Readings are NaN and `age_s` is inf until the motor's first 0x26x frame; `faults` are those of
+    the newest frame (see `drivers.piper.faults`), `status_bits` its raw byte 5.
+    """
+
+    motor: int
+    voltage_v: float = math.nan
+    driver_temp_c: float = math.nan
+    motor_temp_c: float = math.nan
+    bus_current_a: float = math.nan  # 0x26x bytes 6-7
+    current_a: float = math.nan  # 0x25x bytes 2-3 (motor phase current, signed)
+    enabled: bool = False
+    status_bits: int = 0
+    faults: tuple[MotorFault, ...] = ()
+    age_s: float = math.inf
 
 
 @dataclass(frozen=True)
@@ -154,6 +191,29 @@ class FollowerState:
     joints_t_monotonic: float = math.nan  # receipt time of the newest J5/J6 frame (completes a set)
     rx_age_s: dict[int, float] = field(default_factory=dict)  # protocol ID -> time since last receipt
     snapshot_t_monotonic: float = math.nan  # when state() built this snapshot
+    motors: tuple[MotorStatus, ...] = ()  # motor 1..6 in order, once connected
+    gripper_status_bits: int = 0  # 0x2A8 byte 6, raw
+    gripper_faults: tuple[MotorFault, ...] = ()  # from 0x2A8 byte 6, reported as motor 7
+    arm_faults: tuple[Fault, ...] = ()  # from 0x2A1: the status code and the per-joint error bits
+
+    @property
+    def active_faults(self) -> tuple[Fault, ...]:
+        """Every active fault: arm-level first, then by motor (1..6, gripper last)."""
+        arm_level = [f for f in self.arm_faults if not isinstance(f, MotorFault)]
+        per_motor = [f for f in self.arm_faults if isinstance(f, MotorFault)]
+        per_motor += [f for m in self.motors for f in m.faults]
+        per_motor += self.gripper_faults
+        per_motor.sort(key=lambda f: f.motor)  # stable: 0x2A1 bits stay before 0x26x bits of a motor
+        return (*arm_level, *per_motor)
+
+    @property
+    def has_fault(self) -> bool:
+        return bool(self.arm_faults or self.gripper_faults or any(m.faults for m in self.motors))
+
+    @property
+    def fault_summary(self) -> str | None:
+        """One line naming every active fault and its motor, e.g. for an abort message; None without faults."""
+        return describe_faults(self.active_faults)
 
     @property
     def all_enabled(self) -> bool:
@@ -196,11 +256,16 @@ class PiperStats:
 
 @dataclass(frozen=True)
 class CommandRecord:
-    """The last command that went out completely (after clamping)."""
+    """The last command that went out completely (after clamping).
+
+    `gripper_sent` is False for a cycle sent before enable() (or after disable()/reset()): the
+    gripper frame is left out then, see `Piper.command`.
+    """
 
     t_monotonic: float
     joints_rad: np.ndarray
     gripper_m: float
+    gripper_sent: bool = True
 
 
 class _Rate:
@@ -267,13 +332,16 @@ class Piper:
             cfg.speed_percent,
             codec.MIT_FLAG_MIT if cfg.mit_mode else codec.MIT_FLAG_POSITION_VELOCITY,
         )
+        self._install_pos = codec.INSTALL_POSITIONS[cfg.installation_position]
         self._effort_mnm = codec.nm_to_mnm(cfg.gripper_effort_nm)
         self.firmware = "unknown"
         self.hardware = "unknown"
         self.firmware_info: FirmwareInfo | None = None
-        # 0x159 code 0x01 enables the gripper by itself, so command() only sends it once enable()
-        # has succeeded; before that the gripper would move while the joints ignore targets.
-        self._gripper_code = codec.GRIPPER_DISABLE
+        # The gripper control byte (0x159 byte 6) has no "no change" code: 0x00 would switch off a
+        # gripper that something else enabled, 0x01 would enable it while the joints still ignore
+        # targets. So command() sends no gripper frame at all until enable() has succeeded (None),
+        # and again none after disable()/reset(), which power the gripper down with the joints.
+        self._gripper_code: int | None = None
         self._reset_store()
 
     # --- store --------------------------------------------------------------------------------
@@ -289,6 +357,8 @@ class Piper:
             self._gripper: GripperFeedback | None = None
             self._gripper_rx = -math.inf
             self._speed_mrad_s = [0] * 6
+            self._current_ma: list[int | None] = [None] * 6
+            self._low: list[MotorLowSpeed | None] = [None] * 6
             self._low_status = [0] * 6
             self._low_rx = [-math.inf] * 6
             self._limit_replies: dict[int, LimitReply] = {}
@@ -404,9 +474,11 @@ class Piper:
 
     def _on_high_speed(self, m: MotorHighSpeed, now: float) -> bool:
         self._speed_mrad_s[m.motor - 1] = m.speed_mrad_s
+        self._current_ma[m.motor - 1] = m.current_ma
         return True
 
     def _on_low_speed(self, m: MotorLowSpeed, now: float) -> bool:
+        self._low[m.motor - 1] = m
         self._low_status[m.motor - 1] = m.status_bits
         self._low_rx[m.motor - 1] = now
         self._changed.notify_all()
@@ -531,9 +603,10 @@ class Piper:
     def command(self, joints_rad: Sequence[float] | np.ndarray, gripper_m: float) -> bool:
         """Send one command cycle: 0x151 mode, 0x155-0x157 joints, 0x159 gripper.
 
-        The gripper frame carries code 0x01 (enable) only after enable()/recover() succeeded, and
-        0x00 before that or after disable()/reset(). Joints outside the limits are clamped (and
-        counted); NaN/inf or a wrong shape raises
+        The gripper frame (code 0x01, enable) goes out only once enable()/recover() succeeded; before
+        that and after disable()/reset() the cycle has no gripper frame, because the protocol has no
+        "no change" code and 0x00 would switch off a gripper enabled by someone else. Joints outside
+        the limits are clamped (and counted); NaN/inf or a wrong shape raises
         ValueError and nothing is sent. Returns False if a frame could not be sent (unless
         `raise_on_send_error`, which raises PiperBusError).
         """
@@ -556,14 +629,13 @@ class Piper:
                 self._counts["clamped_commands"] += 1
                 self._counts["clamped_joint_mask"] |= outside_mask
         mdeg = [codec.rad_to_mdeg(v) for v in clamped.tolist()]
-        frames = [
-            self._mode_command,
-            *codec.joint_target_frames(mdeg),
-            GripperCommand(codec.m_to_um(gripper_clamped), self._effort_mnm, self._gripper_code),
-        ]
+        gripper_code = self._gripper_code
+        frames: list[codec.Message] = [self._mode_command, *codec.joint_target_frames(mdeg)]
+        if gripper_code is not None:
+            frames.append(GripperCommand(codec.m_to_um(gripper_clamped), self._effort_mnm, gripper_code))
         ok = self._send_all(frames)
         if ok:
-            record = CommandRecord(time.monotonic(), clamped, gripper_clamped)
+            record = CommandRecord(time.monotonic(), clamped, gripper_clamped, gripper_sent=gripper_code is not None)
             with self._lock:
                 self._counts["commands_sent"] += 1
                 self._last_command = record
@@ -575,18 +647,31 @@ class Piper:
         """Send only the 0x151 mode frame (CAN command, MOVE J, configured speed and MIT flag)."""
         return self._send_all([self._mode_command])
 
+    def send_installation_position(self) -> bool:
+        """One 0x151 frame carrying the configured installation position (byte 5); True if sent.
+
+        Nothing is sent for "not_set". enable() calls this once: the setting is not repeated in
+        every cycle, since whether the firmware rewrites its stored value on each frame is unknown.
+        """
+        if self._install_pos == codec.INSTALL_POS_NOT_SET:
+            return False
+        mode = self._mode_command
+        return self._send_all(
+            [ModeCommand(mode.ctrl_mode, mode.move_mode, mode.speed_percent, mode.mit_flag, install_pos=self._install_pos)]
+        )
+
     def emergency_stop(self) -> None:
         """0x150 01: damped descent and latched e-stop; raises PiperBusError if it cannot be sent."""
         self._send_critical(MotionCtrl1(codec.ESTOP_STOP), "emergency stop (0x150 01)")
 
     def reset(self) -> None:
         """0x150 02: clears e-stop, mode and errors and REMOVES MOTOR POWER (the arm falls)."""
-        self._gripper_code = codec.GRIPPER_DISABLE
+        self._gripper_code = None
         self._send_critical(MotionCtrl1(codec.ESTOP_RESUME), "reset (0x150 02)")
 
     def disable(self) -> None:
         """0x471 07 01: disable all motors (the arm falls)."""
-        self._gripper_code = codec.GRIPPER_DISABLE
+        self._gripper_code = None
         self._send_critical(MotorEnable(codec.MOTOR_ALL, False), "disable (0x471 07 01)")
 
     def _count(self, key: str) -> None:
@@ -643,11 +728,13 @@ class Piper:
         """Repeat 0x471 `07 02` every enable_retry_period_s until all six motors report enabled.
 
         Confirmation only counts 0x26x frames received after the second enable frame, so a frame
-        already in flight before a reset cannot confirm early. Then clears and enables the gripper.
-        Raises PiperEnableError naming the motors that did not enable.
+        already in flight before a reset cannot confirm early. Then enables the gripper (clearing a
+        latched error first). Sends the configured installation position once, ahead of the enable
+        frames. Raises PiperEnableError naming the motors that did not enable.
         """
         cfg = self.config
         timeout_s = cfg.enable_timeout_s if timeout_s is None else timeout_s
+        self.send_installation_position()
         start = time.monotonic()
         deadline = start + timeout_s
         confirm_after = math.inf
@@ -681,10 +768,14 @@ class Piper:
 
     def _enable_gripper(self, timeout_s: float) -> None:
         with self._lock:
-            stroke_um = self._gripper.stroke_um if self._gripper is not None else 0
+            gripper = self._gripper
+        stroke_um = gripper.stroke_um if gripper is not None else 0
         stroke_um = max(0, min(stroke_um, codec.m_to_um(self.config.gripper_max_m)))
-        # Clear first: a gripper with a latched error ignores a plain enable.
-        self._send_all([GripperCommand(stroke_um, self._effort_mnm, codec.GRIPPER_DISABLE_CLEAR)])
+        # A gripper with a latched error ignores a plain enable, so the vendor demos clear first with
+        # 0x02 (disable + clear). A gripper that already reports enabled and fault-free is left on:
+        # switching it off for a moment would drop what it holds.
+        if gripper is None or not gripper.enabled or gripper.faults:
+            self._send_all([GripperCommand(stroke_um, self._effort_mnm, codec.GRIPPER_DISABLE_CLEAR)])
         deadline = time.monotonic() + timeout_s
         while True:
             sent_at = time.monotonic()
@@ -754,6 +845,7 @@ class Piper:
         status = self._status or ArmStatus()
         gripper = self._gripper
         enabled_mask = sum(1 << i for i in range(6) if self._low_status[i] & codec.STATUS_BIT_ENABLED)
+        motors = tuple(self._motor_status(i, now) for i in range(6))
         pose = None
         if min(self._pose_rx) > -math.inf:
             p = self._pose_raw
@@ -780,6 +872,29 @@ class Piper:
             flange_pose=pose,
             joints_t_monotonic=self._joints_complete_t,
             snapshot_t_monotonic=now,
+            motors=motors,
+            gripper_status_bits=gripper.status_bits if gripper else 0,
+            gripper_faults=gripper.faults if gripper else (),
+            arm_faults=status.faults,
+        )
+
+    def _motor_status(self, index: int, now: float) -> MotorStatus:
+        current_ma = self._current_ma[index]
+        current_a = math.nan if current_ma is None else current_ma / 1000
+        low = self._low[index]
+        if low is None:
+            return MotorStatus(index + 1, current_a=current_a)
+        return MotorStatus(
+            motor=low.motor,
+            voltage_v=low.voltage_dv / 10,
+            driver_temp_c=float(low.driver_temp_c),
+            motor_temp_c=float(low.motor_temp_c),
+            bus_current_a=low.bus_current_ma / 1000,
+            current_a=current_a,
+            enabled=low.enabled,
+            status_bits=low.status_bits,
+            faults=low.faults,
+            age_s=now - self._low_rx[index],
         )
 
     def wait_for_state(self, predicate: Callable[[FollowerState], bool], timeout_s: float) -> FollowerState | None:
