@@ -139,7 +139,7 @@ def test_temperature_and_error_frames():
     temperatures = codec.decode(parse_one(codec.encode_temperature_reply([30, 31, 32, 33, 34, 35])))
     assert temperatures == codec.TemperatureReport((30, 31, 32, 33, 34, 35))
     error = codec.decode(parse_one(codec.encode_error_reply(0x03, 0x42)))
-    assert error == codec.ErrorReport("g3", 0x03, 0x42) and error.description == "invalid id"
+    assert (error.generation, error.code, error.param, error.description) == ("g3", 0x03, 0x42, "invalid id")
     legacy_error = codec.decode(parse_one(codec.encode_error_reply(0x01, 0x14, generation="legacy"), mode="legacy"))
     assert legacy_error.code == 0x01 and legacy_error.generation == "legacy"
 
@@ -271,3 +271,83 @@ def test_frame_is_valid_independent_check():
 def test_invalid_parser_mode_rejected():
     with pytest.raises(ValueError, match="parser mode"):
         codec.StreamParser("g4")
+
+
+# ====================================================================================
+# Velocity and self-check (requested by the vendor SDK)
+# ====================================================================================
+
+
+def test_velocity_reply_bytes_and_units():
+    raw = codec.encode_velocity_reply([0, 4096, codec.velocity_raw(-2048), 50, 5000, 1])
+    assert raw[:4] == bytes.fromhex("AA 06 02 0C") and len(raw) == 18 and codec.frame_is_valid(raw)
+    assert raw[4:16] == bytes.fromhex("0000 0010 0088 3200 8813 0100")
+    report = codec.decode(parse_one(raw))
+    assert isinstance(report, codec.VelocityReport)
+    assert report.raw == (0, 4096, 0x8800, 50, 5000, 1)
+    assert report.ticks_per_s == (0, 4096, -2048, 50, 5000, 1)
+    assert report.deg_per_s[:3] == (0.0, 360.0, -180.0)
+
+
+def test_velocity_reply_with_an_odd_payload_is_refused():
+    with pytest.raises(codec.FrameDecodeError, match="even number"):
+        codec.decode(parse_one(codec.encode_g3(codec.CMD_READ, codec.FUNC_VELOCITY, b"\x01\x02\x03")))
+
+
+def test_self_check_request_needs_the_dummy_byte_option():
+    request = codec.build_self_check()
+    plain = codec.StreamParser("g3")
+    assert plain.feed(request) == [] and plain.footer_failures == 1
+    device_side = codec.StreamParser("g3", accept_dummy_byte_requests=True)
+    frames = device_side.feed(request + STATUS_ZERO)
+    assert [(f.cmd, f.func, f.data, f.raw) for f in frames[:1]] == [(codec.CMD_SELF_CHECK, 0x00, b"\xfe", request)]
+    assert frames[1].raw == STATUS_ZERO and device_side.resyncs == 0
+    assert codec.decode(frames[0]) is None  # the request itself carries no report
+
+
+def test_dummy_byte_option_still_rejects_a_corrupted_request():
+    corrupted = bytearray(codec.build_self_check())
+    corrupted[4] ^= 0x01
+    parser = codec.StreamParser("g3", accept_dummy_byte_requests=True)
+    assert parser.feed(bytes(corrupted) + STATUS_ZERO) == [parse_one(STATUS_ZERO)]
+    assert parser.check_failures == 1
+
+
+def test_self_check_reply_bytes_and_bits():
+    raw = codec.encode_self_check_reply(0x0201)
+    assert raw[:6] == bytes.fromhex("AA FE 00 02 01 02") and codec.frame_is_valid(raw)
+    report = codec.decode(parse_one(raw))
+    assert report == codec.SelfCheckReport(0x0201)
+    assert len(report.bits) == 10 and report.bits[0] and report.bits[9] and not any(report.bits[1:9])
+
+
+# ====================================================================================
+# Error frames: both candidate layouts
+# ====================================================================================
+
+
+def test_g3_error_frame_is_read_in_both_layouts_and_kept_raw():
+    raw = codec.encode_error_reply(0x01, 0x00)  # AA EE 00 02 01 00 CRC FF
+    report = codec.decode(parse_one(raw))
+    assert (report.code, report.param) == (0x01, 0x00)  # project: DATA[0], DATA[1]
+    assert (report.vendor_code, report.vendor_param) == (0x02, 0x01)  # vendor SDK: frame[3] (= LEN), frame[4]
+    assert not report.layouts_agree and report.raw == raw
+    assert report.summary() == (
+        "device error code 0x01 (checksum), param 0x00 [vendor-SDK reading: code 0x02 (mode), param 0x01]; "
+        f"raw {raw.hex(' ').upper()}"
+    )
+    assert report.summary("vendor_sdk").startswith("device error code 0x02 (mode), param 0x01 [project reading: code 0x01")
+
+
+def test_legacy_error_frame_layouts_agree():
+    raw = codec.encode_error_reply(0x03, 0x14, generation="legacy")
+    report = codec.decode(parse_one(raw, mode="legacy"))
+    assert report.layouts_agree and (report.vendor_code, report.vendor_param) == (0x03, 0x14)
+    assert report.summary() == f"device error code 0x03 (invalid id), param 0x14; raw {raw.hex(' ').upper()}"
+
+
+def test_error_frame_without_payload_is_still_reported():
+    raw = codec.encode_g3(codec.CMD_ERROR, 0x00, b"")
+    report = codec.decode(parse_one(raw))
+    assert report.code is None and report.vendor_code is None and report.raw == raw
+    assert report.description == "no error code" and "raw AA EE 00 00" in report.summary()

@@ -184,3 +184,26 @@ def test_garbage_between_frames_in_auto_mode(frames, garbage, cuts):
         assert frame in recovered[position:], "a well-formed frame was lost after garbage"
         position = recovered.index(frame, position) + 1
     assert_accounting(parser)
+
+
+@FUZZ
+@given(data=st.binary(max_size=400), cuts=st.lists(st.integers(0, 600), max_size=12),
+       positions=st.lists(st.integers(0, 400), max_size=4))
+def test_dummy_byte_requests_are_found_in_noise_and_bytes_stay_accounted(data, cuts, positions):
+    request = codec.build_self_check()
+    stream, inserted = bytearray(), 0
+    previous = 0
+    for at in sorted({min(p, len(data)) for p in positions}):
+        stream += data[previous:at] + request
+        previous = at
+        inserted += 1
+    stream += data[previous:]
+    # Noise may swallow a request whose header lands inside a candidate; delimit each request so
+    # the count is exact: a run of zeros is never a frame and completes any pending candidate.
+    stream = bytes(stream).replace(request, bytes(codec.DEFAULT_MAX_DATA_LEN + 6) + request)
+    parser = codec.StreamParser("g3", accept_dummy_byte_requests=True)
+    frames = feed_all(parser, chunked(stream, cuts)) + flush(parser)
+    assert_accounting(parser)
+    requests = [f for f in frames if f.raw == request]
+    assert len(requests) >= inserted
+    assert all(codec.decode(f) is None for f in requests)  # a request, not a self-check reply

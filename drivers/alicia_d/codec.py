@@ -244,7 +244,13 @@ def format_version_number(number: int) -> str:
 
 
 def parse_version_field(field: bytes) -> str:
-    """A 4-byte version field: u32 LE number, or (Nov 2025 firmware) ASCII digits "0610"."""
+    """A 4-byte version field: u32 LE number, or ASCII digits such as "0610".
+
+    The ASCII form is what an earlier alicia_d_sdk release parsed (its `_parse_version_data`
+    read both fields as four ASCII characters, "0610" -> "6.1.0"); the SDK switched to the u32
+    reading in Dec 2025. Four ASCII digits read as a u32 would be a version of 808 million or
+    more, so the two readings cannot be confused.
+    """
     if len(field) != 4:
         raise FrameDecodeError(f"version field must be 4 bytes, got {len(field)}")
     if all(0x30 <= b <= 0x39 for b in field):
@@ -316,15 +322,26 @@ class StreamParser:
     exceeds ``max_data_len`` are rejected at once, so a corrupted LEN cannot stall the
     stream, and the buffer never holds more than one incomplete frame
     (< max_data_len + 6 bytes).
+
+    ``accept_dummy_byte_requests``: also accept a G3 frame that says LEN = 0 yet carries one
+    data byte covered by the CRC, the form of the self-check request ``AA FE 00 00 FE 93 FF``
+    that hosts send. Only a device (the simulator) needs it; replies never take that form.
     """
 
-    def __init__(self, mode: ParserMode = "g3", *, max_data_len: int = DEFAULT_MAX_DATA_LEN) -> None:
+    def __init__(
+        self,
+        mode: ParserMode = "g3",
+        *,
+        max_data_len: int = DEFAULT_MAX_DATA_LEN,
+        accept_dummy_byte_requests: bool = False,
+    ) -> None:
         if mode not in ("g3", "legacy", "auto"):
             raise ValueError(f"parser mode must be 'g3', 'legacy' or 'auto', got {mode!r}")
         if not 1 <= max_data_len <= 255:
             raise ValueError(f"max_data_len must be in 1..255, got {max_data_len}")
         self.mode: ParserMode = mode
         self.max_data_len = max_data_len
+        self.accept_dummy_byte_requests = accept_dummy_byte_requests
         self._buffer = bytearray()
         self.bytes_in = 0
         self.frames = 0
@@ -442,12 +459,25 @@ class StreamParser:
         if available < total:
             return _INCOMPLETE, None
         if buffer[at + total - 1] != FOOTER:
+            if length == 0 and self.accept_dummy_byte_requests:
+                return self._dummy_byte_candidate(buffer, at)
             return _BAD_FOOTER, None
         body = bytes(buffer[at + 1 : at + 4 + length])
         if g3_check(body) != buffer[at + 4 + length]:
             return _BAD_CHECK, None
         raw = bytes(buffer[at : at + total])
         return _VALID, Frame("g3", body[0], body[1], body[3:], raw)
+
+    def _dummy_byte_candidate(self, buffer: bytearray, at: int) -> tuple[int, Frame | None]:
+        # AA CMD FUNC 00 DUMMY CHK FF, CHK over CMD FUNC 00 DUMMY.
+        if len(buffer) - at < 7:
+            return _INCOMPLETE, None
+        if buffer[at + 6] != FOOTER:
+            return _BAD_FOOTER, None
+        body = bytes(buffer[at + 1 : at + 5])
+        if g3_check(body) != buffer[at + 5]:
+            return _BAD_CHECK, None
+        return _VALID, Frame("g3", body[0], body[1], body[3:], bytes(buffer[at : at + 7]))
 
     def _legacy_candidate(self, buffer: bytearray, at: int) -> tuple[int, Frame | None]:
         available = len(buffer) - at
@@ -587,18 +617,104 @@ class LegacyVersionReport:
     firmware: str
 
 
+# Where the error code sits in an 0xEE frame is unconfirmed for G3: no captured G3 error frame
+# exists. Two readings are decoded side by side so a real frame shows which one holds:
+#   "project":    code = DATA[0], param = DATA[1] (the layout the simulator sends);
+#   "vendor_sdk": code = frame[3], param = frame[4], as alicia_d_sdk 6.1.0 `_parse_error_data`
+#                 reads it. That code dates from G1 framing, where frame[3] is DATA[0]; in G3
+#                 framing frame[3] is LEN, so for G3 the two readings differ. For legacy frames
+#                 they agree.
+ErrorCodeLayout = Literal["project", "vendor_sdk"]
+ERROR_CODE_LAYOUTS: tuple[str, ...] = ("project", "vendor_sdk")
+_VENDOR_ERROR_MIN_FRAME = 7  # the vendor parser refuses shorter error frames
+
+
+def _error_text(code: int | None, param: int | None) -> str:
+    if code is None:
+        return "no code"
+    name = ERROR_CODE_NAMES.get(code, "unknown")
+    return f"code 0x{code:02X} ({name})" + ("" if param is None else f", param 0x{param:02X}")
+
+
 @dataclass(frozen=True)
 class ErrorReport:
-    """Error frame (CMD 0xEE): DATA[0] = code, DATA[1] = parameter (the G3 layout is
-    unverified on hardware; this is the layout the simulator uses)."""
+    """Error frame (CMD 0xEE), decoded in both candidate layouts (see ERROR_CODE_LAYOUTS).
+
+    ``code``/``param`` follow the "project" layout (DATA[0], DATA[1]; None when absent),
+    ``vendor_code``/``vendor_param`` the "vendor_sdk" layout (frame[3], frame[4]; None when the
+    frame is shorter than the vendor parser accepts). ``raw`` is the whole frame.
+    """
 
     generation: Generation
-    code: int
+    code: int | None
     param: int | None
+    vendor_code: int | None = None
+    vendor_param: int | None = None
+    raw: bytes = b""
 
     @property
     def description(self) -> str:
+        """The project reading's name for the code, e.g. "checksum"."""
+        if self.code is None:
+            return "no error code"
         return ERROR_CODE_NAMES.get(self.code, f"unknown error 0x{self.code:02X}")
+
+    @property
+    def layouts_agree(self) -> bool:
+        return (self.code, self.param) == (self.vendor_code, self.vendor_param)
+
+    @property
+    def hex(self) -> str:
+        return self.raw.hex(" ").upper()
+
+    def summary(self, layout: ErrorCodeLayout = "project") -> str:
+        """One line: the chosen reading first, the other when it differs, then the raw bytes."""
+        project = _error_text(self.code, self.param)
+        vendor = _error_text(self.vendor_code, self.vendor_param)
+        first, other, other_name = (project, vendor, "vendor-SDK") if layout == "project" else (vendor, project, "project")
+        text = f"device error {first}"
+        if not self.layouts_agree:
+            text += f" [{other_name} reading: {other}]"
+        return f"{text}; raw {self.hex}"
+
+
+@dataclass(frozen=True)
+class VelocityReport:
+    """Velocity reply (CMD 0x06 FUNC 0x02): one u16 LE per servo, raw as sent.
+
+    Units are ticks/s (4096 ticks per turn), as the vendor SDK converts them. Bit 15 as the sign
+    (Feetech's Present_Speed convention) is an inference; the vendor SDK treats every word as
+    unsigned and clips above 5000. ``raw`` keeps the words so either reading can be applied.
+    """
+
+    raw: tuple[int, ...]
+
+    @property
+    def ticks_per_s(self) -> tuple[int, ...]:
+        """Signed with bit 15 as the sign (inferred, see the class docstring)."""
+        return tuple(-(w & 0x7FFF) if w & 0x8000 else w for w in self.raw)
+
+    @property
+    def deg_per_s(self) -> tuple[float, ...]:
+        return tuple(t * 360.0 / RAW_PER_TURN for t in self.ticks_per_s)
+
+
+SELF_CHECK_BITS = 10  # the vendor SDK decodes ten bits, LSB first
+
+
+@dataclass(frozen=True)
+class SelfCheckReport:
+    """Self-check reply (CMD 0xFE FUNC 0x00): a u16 LE servo-health mask.
+
+    Which servo each bit stands for, and whether a set bit means healthy or failed, is not
+    documented; the vendor SDK only lists ten bits LSB first. Kept raw for that reason.
+    """
+
+    mask: int
+
+    @property
+    def bits(self) -> tuple[bool, ...]:
+        return tuple(bool(self.mask >> i & 1) for i in range(SELF_CHECK_BITS))
 
 
 Message = (
@@ -609,6 +725,8 @@ Message = (
     | LegacyGripperReport
     | LegacyVersionReport
     | ErrorReport
+    | VelocityReport
+    | SelfCheckReport
 )
 
 
@@ -682,12 +800,35 @@ def decode_legacy_version(frame: Frame) -> LegacyVersionReport:
 
 
 def decode_error(frame: Frame) -> ErrorReport:
+    """Both readings of an error frame; never raises for a short payload, so no error frame is lost."""
     if frame.cmd != CMD_ERROR:
         raise FrameDecodeError("not an error frame")
-    if not frame.data:
-        raise FrameDecodeError("error frame without a code")
-    param = frame.data[1] if len(frame.data) > 1 else None
-    return ErrorReport(frame.generation, frame.data[0], param)
+    data, raw = frame.data, frame.raw
+    vendor_ok = len(raw) >= _VENDOR_ERROR_MIN_FRAME
+    return ErrorReport(
+        generation=frame.generation,
+        code=data[0] if data else None,
+        param=data[1] if len(data) > 1 else None,
+        vendor_code=raw[3] if vendor_ok else None,
+        vendor_param=raw[4] if vendor_ok else None,
+        raw=bytes(raw),
+    )
+
+
+def decode_velocity(frame: Frame) -> VelocityReport:
+    if frame.generation != "g3" or frame.cmd != CMD_READ or frame.func != FUNC_VELOCITY:
+        raise FrameDecodeError("not a G3 velocity frame")
+    if len(frame.data) % 2:
+        raise FrameDecodeError(f"velocity frame needs an even number of data bytes, got {len(frame.data)}")
+    return VelocityReport(_u16_words(frame.data, len(frame.data) // 2))
+
+
+def decode_self_check(frame: Frame) -> SelfCheckReport:
+    if frame.generation != "g3" or frame.cmd != CMD_SELF_CHECK:
+        raise FrameDecodeError("not a G3 self-check frame")
+    if len(frame.data) < 2:
+        raise FrameDecodeError(f"self-check frame needs >= 2 data bytes, got {len(frame.data)}")
+    return SelfCheckReport(int.from_bytes(frame.data[:2], "little"))
 
 
 def decode(frame: Frame) -> Message | None:
@@ -702,6 +843,10 @@ def decode(frame: Frame) -> Message | None:
             return decode_status(frame)
         if frame.cmd == CMD_READ and frame.func == FUNC_TEMPERATURE:
             return decode_temperature(frame)
+        if frame.cmd == CMD_READ and frame.func == FUNC_VELOCITY:
+            return decode_velocity(frame)
+        if frame.cmd == CMD_SELF_CHECK and frame.data != DUMMY_DATA:
+            return decode_self_check(frame)  # (a one-byte 0xFE frame is the request, not a reply)
         if frame.cmd == CMD_VERSION:
             return decode_version(frame)
         return None
@@ -747,6 +892,23 @@ def encode_version_reply(serial: str, hardware: str, firmware: str) -> bytes:
 
 def encode_temperature_reply(celsius: Sequence[int]) -> bytes:
     return encode_g3(CMD_READ, FUNC_TEMPERATURE, bytes(int(c) & 0xFF for c in celsius))
+
+
+def encode_velocity_reply(raw_speeds: Sequence[int]) -> bytes:
+    """One u16 LE per servo (ticks/s; bit 15 = negative, see VelocityReport)."""
+    data = b"".join(_check_u16(int(v), "velocity raw").to_bytes(2, "little") for v in raw_speeds)
+    return encode_g3(CMD_READ, FUNC_VELOCITY, data)
+
+
+def velocity_raw(ticks_per_s: int) -> int:
+    """Signed ticks/s -> the u16 word (sign in bit 15, inferred like VelocityReport's reading)."""
+    magnitude = min(abs(int(ticks_per_s)), 0x7FFF)
+    return magnitude | 0x8000 if ticks_per_s < 0 else magnitude
+
+
+def encode_self_check_reply(mask: int) -> bytes:
+    """``AA FE 00 02 <mask LE> CRC FF``: an ordinary G3 frame (only the request has the LEN quirk)."""
+    return encode_g3(CMD_SELF_CHECK, FUNC_DEFAULT, _check_u16(int(mask), "self-check mask").to_bytes(2, "little"))
 
 
 def encode_error_reply(code: int, param: int, *, generation: Generation = "g3") -> bytes:
