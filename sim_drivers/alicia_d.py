@@ -2,8 +2,10 @@
 
 The real :class:`drivers.alicia_d.AliciaD` opens :attr:`SimAliciaD.port` (the pty slave)
 with pyserial and cannot tell the difference: replies are built with the same codec,
-byte for byte. Protocol "g3" answers requests (firmware 6.1); "g2"/"g1" stream the
-legacy joint and gripper/button frames at ``legacy_rate_hz`` instead.
+byte for byte. Protocol "g3" answers requests (firmware 6.1): status, version,
+temperature, velocity, gripper type and self-check (the last two as the vendor SDK sends
+them); "g2"/"g1" stream the legacy joint and gripper/button frames at ``legacy_rate_hz``
+instead.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import numpy as np
 from drivers.alicia_d import codec
 
 SimProtocol = Literal["g3", "g2", "g1"]
-FaultName = Literal["garbage", "bitflip", "truncate", "silence"]
+FaultName = Literal["garbage", "bitflip", "truncate", "silence", "bad_raw", "gripper_raw", "error_reply"]
 
 DEFAULT_SERIAL = "ADLS2026SIM00001"
 _DEFAULT_FIRMWARE = {"g3": "6.1.0", "g2": "6.0.0", "g1": "5.4.0"}
@@ -63,6 +65,9 @@ class _Faults:
     silent_until: float = 0.0
     raw_override: tuple[int, ...] = ()
     raw_override_count: int = 0
+    gripper_raw_override: int = 0
+    gripper_raw_override_count: int = 0
+    error_replies: list[bytes] = field(default_factory=list)
 
 
 class SimAliciaD:
@@ -70,7 +75,11 @@ class SimAliciaD:
 
     Records what the host sent: ``torque_enabled`` (None until commanded),
     ``torque_commands``, ``zero_requests``, ``status_polls``, ``version_queries``,
-    ``unknown_commands`` and ``commands`` (a Counter of (cmd, func)).
+    ``velocity_queries``, ``self_check_requests``, ``unknown_commands`` and ``commands`` (a
+    Counter of (cmd, func)).
+
+    ``velocities_raw`` (u16 words, see ``codec.VelocityReport``) and ``self_check_mask`` are
+    what the velocity and self-check replies report; a still, healthy arm by default.
     """
 
     def __init__(
@@ -84,6 +93,8 @@ class SimAliciaD:
         legacy_rate_hz: float = 200.0,
         legacy_gripper_closed_raw: int = codec.LEGACY_GRIPPER_CLOSED_RAW_50MM,
         temperatures_c: tuple[int, ...] = (35, 35, 36, 34, 33, 33),
+        velocities_raw: tuple[int, ...] = (0,) * 6,
+        self_check_mask: int = 0,
         answer_legacy_version: bool = True,
         seed: int = 0,
     ) -> None:
@@ -99,6 +110,8 @@ class SimAliciaD:
         self.legacy_rate_hz = legacy_rate_hz
         self.legacy_gripper_closed_raw = legacy_gripper_closed_raw
         self.temperatures_c = temperatures_c
+        self.velocities_raw = velocities_raw
+        self.self_check_mask = self_check_mask
         self.answer_legacy_version = answer_legacy_version
         self._rng = random.Random(seed)
         self._lock = threading.Lock()
@@ -117,6 +130,8 @@ class SimAliciaD:
         self.zero_requests = 0
         self.status_polls = 0
         self.version_queries = 0
+        self.velocity_queries = 0
+        self.self_check_requests = 0
         self.unknown_commands = 0
         self.host_check_failures = 0
         # What the simulator did
@@ -155,7 +170,10 @@ class SimAliciaD:
         # the host has the port closed (e.g. between reconnects).
         self.port = os.ttyname(slave_fd)
         self._stop.clear()
-        self._parser = codec.StreamParser("g3" if self.protocol == "g3" else "legacy")
+        # Dummy-byte requests: the host's self-check request says LEN = 0 but carries one byte.
+        self._parser = codec.StreamParser(
+            "g3" if self.protocol == "g3" else "legacy", accept_dummy_byte_requests=self.protocol == "g3"
+        )
         self._thread = threading.Thread(target=self._serve, name=f"sim-alicia-d[{self.port}]", daemon=True)
         self._thread.start()
 
@@ -197,7 +215,12 @@ class SimAliciaD:
         * ``inject("truncate", count=1)``: send only a random prefix of the next frames;
         * ``inject("silence", seconds=0.5)``: ignore requests and stop streaming;
         * ``inject("bad_raw", joints_raw=[...6 u16...], count=1)``: correctly framed replies
-          carrying these joint counts (e.g. > 4095), for the driver's plausibility checks.
+          carrying these joint counts (e.g. > 4095), for the driver's plausibility checks;
+        * ``inject("gripper_raw", raw=1050, count=1)``: status replies whose gripper word is
+          ``raw`` (e.g. a trigger that reads above 1000);
+        * ``inject("error_reply", frame=b"...")`` or ``inject("error_reply", code=1, param=0)``:
+          send that 0xEE frame (raw bytes, or built in the project's layout) instead of the
+          next reply.
         """
         with self._lock:
             if fault == "garbage":
@@ -214,11 +237,25 @@ class SimAliciaD:
                     raise ValueError(f"bad_raw needs 6 joint raws, got {len(values)}")
                 self._faults.raw_override = values
                 self._faults.raw_override_count += int(kwargs.get("count", 1))
+            elif fault == "gripper_raw":
+                raw = int(kwargs["raw"])  # type: ignore[call-overload]
+                if not 0 <= raw <= 0xFFFF:
+                    raise ValueError(f"gripper_raw must fit in u16, got {raw}")
+                self._faults.gripper_raw_override = raw
+                self._faults.gripper_raw_override_count += int(kwargs.get("count", 1))  # type: ignore[call-overload]
+            elif fault == "error_reply":
+                if "frame" in kwargs:
+                    frame = bytes(kwargs["frame"])  # type: ignore[arg-type]
+                else:
+                    frame = codec.encode_error_reply(int(kwargs.get("code", 0)), int(kwargs.get("param", 0)))  # type: ignore[call-overload]
+                self._faults.error_replies.append(frame)
             elif fault == "silence":
                 seconds = float(kwargs.get("seconds", 0.5))
                 self._faults.silent_until = max(self._faults.silent_until, time.monotonic() + seconds)
             else:
-                raise ValueError(f"unknown fault {fault!r}; use garbage, bitflip, truncate, silence or bad_raw")
+                raise ValueError(
+                    f"unknown fault {fault!r}; use garbage, bitflip, truncate, silence, bad_raw, gripper_raw or error_reply"
+                )
         self._wake()
 
     @property
@@ -230,7 +267,14 @@ class SimAliciaD:
         """Frames still to be corrupted plus garbage bytes still to be sent."""
         with self._lock:
             f = self._faults
-            return f.bitflips + f.truncations + len(f.garbage) + f.raw_override_count
+            return (
+                f.bitflips
+                + f.truncations
+                + len(f.garbage)
+                + f.raw_override_count
+                + f.gripper_raw_override_count
+                + len(f.error_replies)
+            )
 
     def _apply_faults(self, frame: bytes) -> bytes:
         with self._lock:
@@ -304,6 +348,9 @@ class SimAliciaD:
         self.bytes_lost += len(data) - written
 
     def _send(self, frame: bytes) -> None:
+        with self._lock:
+            if self._faults.error_replies:
+                frame = self._faults.error_replies.pop(0)  # in place of this reply
         self._write(self._apply_faults(frame))
 
     def _pose(self) -> LeaderPose | None:
@@ -365,6 +412,14 @@ class SimAliciaD:
         elif key == (codec.CMD_READ, codec.FUNC_TEMPERATURE):
             self._send(codec.encode_temperature_reply(self.temperatures_c))
             self.replies_sent += 1
+        elif key == (codec.CMD_READ, codec.FUNC_VELOCITY):
+            self.velocity_queries += 1
+            self._send(codec.encode_velocity_reply(self.velocities_raw))
+            self.replies_sent += 1
+        elif key == (codec.CMD_SELF_CHECK, codec.FUNC_DEFAULT):
+            self.self_check_requests += 1
+            self._send(codec.encode_self_check_reply(self.self_check_mask))
+            self.replies_sent += 1
         elif key == (codec.CMD_GRIPPER_TYPE, codec.FUNC_GRIPPER_TYPE):
             self._send(codec.encode_g3(codec.CMD_GRIPPER_TYPE, codec.FUNC_GRIPPER_TYPE, b"\x00"))
             self.replies_sent += 1
@@ -396,6 +451,10 @@ class SimAliciaD:
     def _status_reply(self, pose: LeaderPose) -> bytes:
         joints_raw = self._joints_raw(pose)
         gripper_raw = int(round(min(max(pose.gripper, 0.0), 1.0) * codec.GRIPPER_RAW_MAX))
+        with self._lock:
+            if self._faults.gripper_raw_override_count > 0:
+                self._faults.gripper_raw_override_count -= 1
+                gripper_raw = self._faults.gripper_raw_override
         status = (codec.STATUS_RIGHT_BUTTON if pose.right_button else 0) | (
             codec.STATUS_LEFT_BUTTON if pose.left_button else 0
         )

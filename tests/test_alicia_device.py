@@ -545,3 +545,69 @@ def test_observation_features_name_joints_and_units():
     assert list(AliciaD.observation_features)[:7] == ["joint_1", "joint_2", "joint_3", "joint_4", "joint_5", "joint_6",
                                                       "gripper"]
     assert AliciaD.observation_features["joint_1"] == "rad"
+
+
+# ====================================================================================
+# Hardening: gripper clamp, error frames, velocity and self-check replies
+# ====================================================================================
+
+import logging  # noqa: E402
+
+
+def test_sim_answers_velocity_and_self_check_like_firmware_6_1(operator):
+    velocities = (0, 50, codec.velocity_raw(-100), 0, 4096, 0)
+    with SimAliciaD(operator, velocities_raw=velocities, self_check_mask=0x03FF) as sim, serial.Serial(
+        sim.port, 1_000_000, timeout=1.0
+    ) as port:
+        port.write(codec.build_velocity_poll())
+        assert port.read(18) == codec.encode_velocity_reply(velocities)
+        port.write(codec.build_self_check())  # the LEN = 0 quirk request the vendor SDK sends
+        assert port.read(8) == codec.encode_self_check_reply(0x03FF)
+        port.write(codec.build_status_poll())  # and the stream stays in step afterwards
+        assert codec.decode(codec.StreamParser("g3").feed(port.read(21))[0]).joints_raw == (2048,) * 6
+    assert (sim.velocity_queries, sim.self_check_requests, sim.unknown_commands, sim.host_check_failures) == (1, 1, 0, 0)
+
+
+def test_gripper_word_above_range_is_clamped_counted_and_the_sample_kept(leader, sim, operator):
+    operator.set(gripper=1.0)
+    settle_on(leader, operator)
+    before = leader.stats()
+    sim.inject("gripper_raw", raw=1200, count=5)  # above the old 1100 rejection threshold
+    wait_until(lambda: leader.stats().gripper_clamps == 5, what="5 clamped gripper words")
+    wait_until(lambda: sim.pending_faults() == 0)
+    wait_for_new_samples(leader, 3)
+    after = leader.stats()
+    assert after.gripper_raw_max == 1200
+    assert after.rejected_implausible == before.rejected_implausible  # nothing dropped
+    assert after.samples - before.samples == after.joint_frames - before.joint_frames
+    assert leader.latest().gripper == 1.0
+
+
+def test_error_frames_are_counted_logged_and_kept_raw(sim, caplog):
+    caplog.set_level(logging.WARNING, logger="drivers.alicia_d.device")
+    frames = [codec.encode_error_reply(code, 0x00) for code in (0x00, 0x01, 0x02)]
+    with AliciaD(make_config(sim.port, error_frame_history=2)) as leader:
+        wait_for_new_samples(leader, 3)
+        for frame in frames:
+            sim.inject("error_reply", frame=frame)
+        stats = wait_until(lambda: (s := leader.stats()).error_frames == 3 and s, what="3 error frames")
+        assert stats.recent_error_frames == tuple(f.hex(" ").upper() for f in frames[1:])  # the last two, oldest first
+        assert stats.last_device_error.startswith("device error code 0x02 (mode), param 0x00 [vendor-SDK reading:")
+        wait_until(lambda: sum("device error" in r.getMessage() for r in caplog.records) == 3, what="3 log lines")
+        wait_for_new_samples(leader, 3)  # polling carries on
+    logged = [r.getMessage() for r in caplog.records if "device error" in r.getMessage()]
+    assert all(f.hex(" ").upper() in line for f, line in zip(frames, logged))
+
+
+def test_error_code_layout_chooses_which_reading_leads(sim):
+    with AliciaD(make_config(sim.port, error_code_layout="vendor_sdk")) as leader:
+        wait_for_new_samples(leader, 3)
+        sim.inject("error_reply", code=0x01, param=0x00)
+        stats = wait_until(lambda: (s := leader.stats()).error_frames == 1 and s, what="an error frame")
+    assert stats.last_device_error.startswith("device error code 0x02 (mode), param 0x01 [project reading: code 0x01")
+
+
+@pytest.mark.parametrize("key, value", [("error_code_layout", "frame3"), ("error_frame_history", 0)])
+def test_hardening_config_validation_names_the_key(key, value):
+    with pytest.raises(ValueError, match=f"AliciaDConfig.{key}"):
+        AliciaDConfig(port="/dev/ttyACM0", **{key: value})

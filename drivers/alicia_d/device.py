@@ -14,6 +14,7 @@ firmware it is derived from the trigger potentiometer (2048 = released,
 from __future__ import annotations
 
 import collections
+import logging
 import math
 import select
 import threading
@@ -26,6 +27,8 @@ import serial
 
 from drivers.alicia_d import codec
 
+log = logging.getLogger(__name__)
+
 REZERO_CONFIRMATION = "I understand this cannot be undone"
 
 ProtocolChoice = Literal["auto", "g3", "legacy"]
@@ -36,9 +39,6 @@ DetectedProtocol = Literal["g3", "g2", "g1"]
 _LEGACY_LISTEN_SLICE_S = 0.05
 # Read timeout for platforms whose serial object has no selectable file descriptor.
 _FALLBACK_READ_TIMEOUT_S = 0.002
-# G3 gripper words slightly above 1000 are clipped (as the vendor does); far above is
-# a corrupted word.
-_GRIPPER_RAW_REJECT_ABOVE = 1100
 _TIMING_HISTORY = 4096
 
 
@@ -64,6 +64,11 @@ class AliciaDConfig:
     ``button_debounce_samples``: a button state must repeat in this many consecutive
     frames before it counts, so a single corrupted status byte cannot start an episode.
     ``torque_on_connect``: None leaves the torque as it is.
+    ``error_code_layout``: which reading of an 0xEE error frame leads in ``last_device_error``
+    ("project": DATA[0]/DATA[1]; "vendor_sdk": frame[3]/frame[4] as alicia_d_sdk reads it). The
+    G3 layout is unconfirmed; both readings and the raw bytes are always kept, so a real error
+    frame shows which one to set here.
+    ``error_frame_history``: how many of the latest error frames ``LeaderStats`` keeps as hex.
     """
 
     port: str
@@ -87,6 +92,8 @@ class AliciaDConfig:
     stale_after_s: float = 0.1
     stats_window_s: float = 1.0
     reject_follower_serial: bool = True
+    error_code_layout: codec.ErrorCodeLayout = "project"
+    error_frame_history: int = 16
 
     def __post_init__(self) -> None:
         def require(ok: bool, key: str, allowed: str) -> None:
@@ -115,6 +122,16 @@ class AliciaDConfig:
         require(self.reconnect_interval_s > 0.0, "reconnect_interval_s", "> 0 s")
         require(self.stale_after_s > 0.0, "stale_after_s", "> 0 s")
         require(self.stats_window_s > 0.0, "stats_window_s", "> 0 s")
+        require(
+            self.error_code_layout in codec.ERROR_CODE_LAYOUTS,
+            "error_code_layout",
+            " or ".join(repr(v) for v in codec.ERROR_CODE_LAYOUTS),
+        )
+        require(
+            isinstance(self.error_frame_history, int) and 1 <= self.error_frame_history <= 1024,
+            "error_frame_history",
+            "an integer in 1..1024",
+        )
 
 
 @dataclass(frozen=True)
@@ -159,6 +176,12 @@ class LeaderStats:
     samples; ``round_trip_*`` is poll write -> reply read; ``sample_age_s`` is now minus
     the latest sample's receipt time, and ``stale`` means it exceeds ``stale_after_s``.
     ``last_error`` describes the last serial problem (None while all is well).
+    Gripper: a G3 trigger word above 1000 is clamped to 1000 and the sample kept;
+    ``gripper_clamps`` counts those samples and ``gripper_raw_max`` is the highest word seen
+    (a trigger that reads high shows here). Device error frames (0xEE): ``error_frames``
+    counts them, ``last_device_error`` describes the latest in both candidate layouts, and
+    ``recent_error_frames`` holds the latest ones as hex (oldest first); every one is also
+    logged with its raw bytes.
     """
 
     connected: bool
@@ -193,6 +216,9 @@ class LeaderStats:
     round_trip_p99_s: float | None
     last_error: str | None
     overheat: bool
+    gripper_clamps: int = 0
+    gripper_raw_max: int | None = None
+    recent_error_frames: tuple[str, ...] = ()
 
 
 class _DebouncedButton:
@@ -274,6 +300,10 @@ class AliciaD:
         self._decode_errors = 0
         self._error_frames = 0
         self._last_device_error: str | None = None
+        self._recent_error_frames: collections.deque[str] = collections.deque(maxlen=self.config.error_frame_history)
+        self._pending_log: list[str] = []  # written after the lock is released
+        self._gripper_clamps = 0
+        self._gripper_raw_max: int | None = None
         self._unknown_status = 0
         self._rejections: collections.Counter[str] = collections.Counter()
         self._overruns = 0
@@ -409,6 +439,9 @@ class AliciaD:
                 round_trip_p99_s=_percentile(round_trips, 99),
                 last_error=self._last_error,
                 overheat=self._overheat,
+                gripper_clamps=self._gripper_clamps,
+                gripper_raw_max=self._gripper_raw_max,
+                recent_error_frames=tuple(self._recent_error_frames),
             )
 
     # ================================================================================
@@ -526,6 +559,11 @@ class AliciaD:
             wake_at = min(deadline, next_query) if want_g3 else deadline
             data = self._read_available(port, wake_at - time.monotonic())
             for frame in self._parser.feed(data):
+                if frame.cmd == codec.CMD_ERROR:
+                    with self._lock:
+                        self._on_error_report(codec.decode_error(frame))
+                    self._flush_log()
+                    continue
                 if frame.generation == "g3" and frame.cmd == codec.CMD_VERSION:
                     try:
                         version = codec.decode_version(frame)
@@ -635,6 +673,9 @@ class AliciaD:
                 if not answered and self._status_replies > replies_before:
                     answered = True
                     self._round_trips.append(received_at - sent_at)
+                queued_log = bool(self._pending_log)
+            if queued_log:
+                self._flush_log()
         if not answered:
             with self._lock:
                 self._timeouts += 1
@@ -646,6 +687,9 @@ class AliciaD:
                 received_at = time.monotonic()
                 with self._lock:
                     self._ingest(data, received_at)
+                    queued_log = bool(self._pending_log)
+                if queued_log:
+                    self._flush_log()
 
     def _on_port_error(self, exc: BaseException) -> None:
         with self._lock:
@@ -692,8 +736,20 @@ class AliciaD:
             elif isinstance(message, codec.LegacyGripperReport):
                 self._on_legacy_gripper(message)
             elif isinstance(message, codec.ErrorReport):
-                self._error_frames += 1
-                self._last_device_error = f"device error 0x{message.code:02X} ({message.description}), param {message.param}"
+                self._on_error_report(message)
+
+    def _on_error_report(self, report: codec.ErrorReport) -> None:
+        self._error_frames += 1
+        self._last_device_error = report.summary(self.config.error_code_layout)
+        self._recent_error_frames.append(report.hex)
+        self._pending_log.append(f"Alicia-D on {self.config.port}: {self._last_device_error}")
+
+    def _flush_log(self) -> None:
+        """Log what _ingest queued; called without the lock so a slow log handler cannot stall readers."""
+        with self._lock:
+            lines, self._pending_log = self._pending_log, []
+        for line in lines:
+            log.warning("%s", line)
 
     def _reject(self, reason: str) -> None:
         self._rejections[reason] += 1
@@ -717,12 +773,16 @@ class AliciaD:
             self._right_presses += 1
 
     def _on_status(self, report: codec.StatusReport, received_at: float) -> None:
-        if report.gripper_raw > _GRIPPER_RAW_REJECT_ABOVE:
-            self._reject("gripper_raw_out_of_range")
-            return
         joints = self._joints_plausible(report.joints_raw, received_at)
         if joints is None:
             return
+        # A trigger that reads a little above its range must not cost the whole sample (the
+        # follower would hold as if the leader had gone stale): the openness is clipped to 1.0.
+        raw = report.gripper_raw
+        if self._gripper_raw_max is None or raw > self._gripper_raw_max:
+            self._gripper_raw_max = raw
+        if raw > codec.GRIPPER_RAW_MAX:
+            self._gripper_clamps += 1
         if report.buttons_valid:
             self._update_buttons(report.left_button, report.right_button)
         elif not report.overheat:
