@@ -458,7 +458,7 @@ def test_each_injected_motor_fault_is_decoded_and_names_its_motor(rig):
         sim.inject("motor_fault", motor=motor, fault=kind)
         state = piper.wait_for_state(lambda s: s.has_fault, 1.0)
         assert state is not None, kind
-        assert state.motors[motor - 1].faults == (MotorFault(motor, kind, detail=state.motors[motor - 1].faults[0].detail),)
+        assert [(f.motor, f.fault) for f in state.motors[motor - 1].faults] == [(motor, kind)]
         assert state.active_faults == state.motors[motor - 1].faults
         assert state.fault_summary.startswith(f"motor {motor}: {kind.value}")
         assert all(not m.faults for m in state.motors if m.motor != motor)

@@ -10,6 +10,10 @@ Send failures: `command()` returns False and the failure is counted, remembered
 that checks `state().stale` each tick sees it. With `raise_on_send_error=True` it raises
 `PiperBusError` instead. `emergency_stop()` always raises if the stop frame could not be sent.
 
+Faults the arm reports (motor status bits, gripper status, 0x2A1 status and error code) are
+decoded into `FollowerState` (`active_faults`, `fault_summary`) but acted on by nobody here:
+whether a fault aborts a session is the application's decision. `stale` stays about freshness.
+
 `disconnect()` neither disables nor stops the arm: removing motor power drops it, so that is
 left to an explicit `disable()` / `emergency_stop()` by the application.
 """
@@ -169,6 +173,14 @@ class MotorStatus:
 
 @dataclass(frozen=True)
 class FollowerState:
+    """One snapshot of the follower.
+
+    Faults: `motors[i].faults` (0x26x), `gripper_faults` (0x2A8) and `arm_faults` (0x2A1) hold what
+    the newest frame of each source reports; `active_faults` lists them all, `fault_summary` is the
+    one-line text for a message. A fault stays listed only while the arm keeps reporting it; how
+    old a motor's report is, is `motors[i].age_s`.
+    """
+
     joints_rad: np.ndarray  # (6,) measured, from 0x2A5-0x2A7
     gripper_m: float  # measured opening, from 0x2A8
     ctrl_mode: int  # 0x2A1 byte 0 (1 = CAN command mode)
