@@ -518,7 +518,7 @@ def test_injected_arm_status_and_error_code_are_decoded(rig):
     assert state.fault_summary == "arm: unknown arm status 0x42; arm: unknown error-code bit 15 (0x2A1 bytes 6-7)"
 
 
-def test_raw_unknown_bit_injection_sends_that_bit(rig):
+def test_raw_bit_injection_sets_that_bit_and_bad_injections_are_refused(rig):
     sim, piper = rig
     sim.inject("motor_fault", motor=2, bit=7)
     state = piper.wait_for_state(lambda s: s.motors[1].faults, 1.0)
