@@ -7,14 +7,16 @@ fix the file without reading code.
 
 from __future__ import annotations
 
+import importlib.resources
 import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-CONFIG_DIR = REPO_ROOT / "config"
+# config/ of the source tree, installed as the package isr_teleop_config (pyproject.toml), so an
+# installed product finds its default config and robot model from any working directory.
+CONFIG_DIR = Path(str(importlib.resources.files("isr_teleop_config")))
 DEFAULT_CONFIG = CONFIG_DIR / "sim.toml"
 
 JOINT_NAMES = ("joint_1", "joint_2", "joint_3", "joint_4", "joint_5", "joint_6")

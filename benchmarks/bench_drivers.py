@@ -53,8 +53,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from machine import cpu_model, usable_cores  # noqa: E402 - beside this script
+
 from app.config import DEFAULT_CONFIG, load_config  # noqa: E402
-from app.mapping import JointMapping  # noqa: E402
+from app.recording.mapping import JointMapping  # noqa: E402
 from drivers.alicia_d import AliciaD, AliciaDConfig, measure_timing  # noqa: E402
 from drivers.cameras import Camera, CameraConfig  # noqa: E402
 from drivers.piper import Piper, PiperConfig  # noqa: E402
@@ -63,7 +65,6 @@ from sim_drivers.alicia_d import LeaderPose, SimAliciaD  # noqa: E402
 from sim_drivers.camera import SimCameraSource, SimScene  # noqa: E402
 from sim_drivers.operator import SyntheticOperator  # noqa: E402
 from sim_drivers.piper import SimPiper  # noqa: E402
-from machine import cpu_model, usable_cores  # noqa: E402 - beside this script
 
 CAMERA_VIEWS = ("front", "wrist")
 # Feedback ID groups of the Piper (base IDs, feedback offset 0).

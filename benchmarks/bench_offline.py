@@ -6,7 +6,7 @@ The 50-episode source dataset is synthetic but shaped like a recording of the si
 synthetic operator's motions (cycling steady / hesitant / hurried), both cameras rendered by
 `SimCameraSource.render`, written through `EpisodeDatasetWriter` (the recorder's writer). It is
 built once and cached (default: $TMPDIR/isr-bench-offline). Each measurement runs the real command
-line (`python -m app.cli resample`) in a fresh process on an empty destination, so process start-up
+line (`python -m app resample`) in a fresh process on an empty destination, so process start-up
 and the lerobot/torch import of the parent and of every pool worker are counted, as a user pays them.
 """
 
@@ -38,7 +38,7 @@ def synthetic_episode_frames(operator, episode_index: int, cameras: dict, kinema
                              task: str = "Pick up the red block and place it on the green target."):
     """Frames of one episode as the recorder would add them: the operator's motion between its
     start and stop presses, the follower exactly on the leader, both cameras rendered."""
-    from app.features import image_key
+    from app.datasets.features import image_key
 
     window = operator.episode_schedule(episode_index)
     n = max(2, int(window.duration_s * fps))
@@ -64,8 +64,9 @@ def synthetic_episode_frames(operator, episode_index: int, cameras: dict, kinema
 def build_synthetic_source(root: Path, episodes: int, *, width: int = 640, height: int = 480,
                            duration_scale: float = 0.3, seed: int = 0) -> Path:
     """A raw dataset of `episodes` synthetic episodes at `root` (resumes a partial build)."""
-    from app.datasets import EpisodeDatasetWriter, episode_count
-    from app.features import build_features
+    from app.datasets.features import build_features
+    from app.datasets.layout import episode_count
+    from app.datasets.writer import EpisodeDatasetWriter
     from isr.kinematics import PiperKinematics
     from sim_drivers.camera import SimCameraSource
     from sim_drivers.operator import SyntheticOperator
@@ -92,7 +93,7 @@ def run_resample(src: Path, dst: Path, workers: int) -> tuple[float, float, str]
     if dst.exists():
         shutil.rmtree(dst)
     env = dict(os.environ, HF_HUB_OFFLINE="1")
-    command = [sys.executable, "-m", "app.cli", "resample", str(src), str(dst), "--workers", str(workers),
+    command = [sys.executable, "-m", "app", "resample", str(src), str(dst), "--workers", str(workers),
                "--no-progress"]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
@@ -114,12 +115,11 @@ def main() -> int:
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = parser.parse_args()
 
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    from app.cli import quiet_ffmpeg
-    from app.datasets import committed_episodes
-    from app.offline import usable_cpus
+    from app.datasets.layout import committed_episodes
+    from app.standardize.resample import usable_cpus
+    from app.startup import configure_process
 
-    quiet_ffmpeg()
+    configure_process(log_level=None)
     src = args.cache / f"source-{args.episodes}"
     start = time.perf_counter()
     build_synthetic_source(src, args.episodes)

@@ -335,7 +335,7 @@ def _wait(predicate, timeout: float, what: str, interval: float = 0.01):
 
 def _start_rig_session(config, *, with_writers: bool):
     """A Session on the simulated rig, engaged (the follower tracks the moving leader)."""
-    from app.session import Session, State
+    from app.recording.session import Session, State
 
     session = Session(config)
     if with_writers:
@@ -488,8 +488,8 @@ class DaemonUnderTest:
     and the benchmark's own client on the same socket (polling at 2 Hz, as a light ctl would)."""
 
     def __init__(self, workdir: Path, *, frontend: str, idle_s: float, press_buttons: bool):
-        from app.client import DaemonClient
-        from app.daemon_process import DaemonProcess, daemon_command
+        from app.frontends.client import DaemonClient
+        from app.frontends.daemon_process import DaemonProcess, daemon_command
 
         workdir.mkdir(parents=True, exist_ok=True)
         # Unix socket paths are limited to 107 bytes; the work directory may be deep.
@@ -511,7 +511,7 @@ class DaemonUnderTest:
         if frontend == "tui":
             from recording_helpers import TerminalProcess
 
-            self.tui = TerminalProcess([sys.executable, "-m", "app.cli", "tui", "--attach", "--socket",
+            self.tui = TerminalProcess([sys.executable, "-m", "app", "tui", "--attach", "--socket",
                                         str(self.socket_path)], cwd=REPO)
             _wait(lambda: self.client.request("hello")["clients"] >= 2, 60, "the TUI to attach")
             time.sleep(2.0)  # its first full draw
@@ -538,7 +538,7 @@ class DaemonUnderTest:
         return reply
 
     def timing(self, episode_index: int) -> dict | None:
-        from app.episode_log import read_recording_meta
+        from app.datasets.recording_meta import read_recording_meta
 
         return read_recording_meta(self.raw_dir).get("episodes", {}).get(str(episode_index))
 
@@ -695,7 +695,7 @@ class LeRobotLoop:
 
     def record(self, duration: float, save_at: list[float]):
         """Records for `duration` s, then saves; returns (timing summary, save_episode seconds)."""
-        from app.timing import EpisodeTiming
+        from app.recording.timing import EpisodeTiming
 
         cfg = self.session.config
         rig = self.session.rig
@@ -750,9 +750,9 @@ class LeRobotLoop:
 
 def run_lerobot(args, workdir: Path, results: list[dict]) -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    from app.features import ROBOT_TYPE
     from recording_helpers import sim_config
+
+    from app.datasets.features import ROBOT_TYPE
 
     config = sim_config(workdir / "lerobot-rig", operator_idle_s=args.operator_idle_s)
     sampler = RssSampler()
@@ -827,25 +827,12 @@ def run_lerobot(args, workdir: Path, results: list[dict]) -> None:
         sampler.stop()
 
 
-class _NoTorchcodecTraceback:
-    """torchcodec cannot load without system FFmpeg libs; lerobot logs a long traceback and falls
-    back to PyAV (which every writer here uses), so the traceback is noise in the progress log."""
-
-    def filter(self, record) -> bool:
-        return "torchcodec" not in record.getMessage()
-
-
 def worker_main(args) -> int:
     import logging
 
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    os.environ.setdefault("HF_DATASETS_DISABLE_PROGRESS_BARS", "1")  # one bar per save_episode
-    os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its banner to stderr per encode; errors only
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    logging.getLogger("lerobot.utils.import_utils").addFilter(_NoTorchcodecTraceback())
-    from app.cli import quiet_ffmpeg
+    from app.startup import configure_process
 
-    quiet_ffmpeg()  # libx264 prints per-stream statistics when each episode's encoder closes
+    configure_process(logging.WARNING)
     signal.signal(signal.SIGTERM, _raise_interrupt)  # the parent's terminate shuts down cleanly
     workdir = Path(args.workdir)
     out = {"mode": args.worker, "episodes": [], "error": None}
@@ -1117,7 +1104,7 @@ def session_table(run: dict, args) -> str:
                f"worst max {_fmt(worst_max, 1)} ms{_mark(worst_max is not None and worst_max < TARGET_MAX_MS)}, "
                f"worst camera repeated + skipped per camera per episode {_fmt(worst_cam)}"
                f"{_mark(worst_cam is not None and worst_cam <= 1)} (target ≤ 1)"
-               + (f"; CPU: " + ", ".join(f"{k} {_fmt(v, 2)}" for k, v in cpu["processes"].items()) if cpu else ""))
+               + ("; CPU: " + ", ".join(f"{k} {_fmt(v, 2)}" for k, v in cpu["processes"].items()) if cpu else ""))
     return "\n".join(out)
 
 

@@ -1,10 +1,6 @@
-"""Test-suite wide settings: datasets never reach for the Hub, FFmpeg stays quiet."""
+"""Test-suite wide settings: the product's process start-up (datasets never reach for the Hub,
+FFmpeg and torchcodec stay quiet); pytest keeps its own logging."""
 
-import os
+from app.startup import configure_process
 
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
-os.environ.setdefault("HF_DATASETS_DISABLE_PROGRESS_BARS", "1")
-
-from app.cli import quiet_ffmpeg  # noqa: E402
-
-quiet_ffmpeg()
+configure_process(log_level=None)

@@ -9,12 +9,12 @@ import threading
 from pathlib import Path
 from types import SimpleNamespace
 
-from app.commands import PROTOCOL_VERSION
 from app.config import load_config
-from app.control import ControlServer
-from app.health import rig_rows
-from app.mapping import JointMapping
-from app.snapshot import EpisodeView, EventLog, Snapshot
+from app.frontends.control import ControlServer
+from app.recording.commands import PROTOCOL_VERSION
+from app.recording.health import rig_rows
+from app.recording.mapping import JointMapping
+from app.recording.snapshot import EpisodeView, EventLog, Snapshot
 
 LEADER_POSE = (0.35, 0.15, -1.40, 0.05, -1.19, 0.30)  # follower space: J2 near, J5 at a limit
 
@@ -106,7 +106,7 @@ class FakeBackend:
 
     # ------------------------------------------------------------------ the Backend protocol
     def snapshot(self) -> Snapshot:
-        from app.health import rig_alerts
+        from app.recording.health import rig_alerts
 
         moving = self.state in ("teleop", "recording")
         rest = (0.0, 0.2, -0.2, 0.0, 0.0, 0.0)

@@ -73,7 +73,7 @@ def load_lerobot(dataset_dir: Path):
 
 def video_stamps(dataset_dir: Path, episode_index: int, key: str) -> list[int]:
     """Frame stamps decoded from one episode's video window."""
-    from app.datasets import episode_row, iter_video_frames, read_info, video_file_path, video_window
+    from app.datasets.layout import episode_row, iter_video_frames, read_info, video_file_path, video_window
     from sim_drivers.camera import decode_frame_index
 
     info = read_info(dataset_dir)
@@ -109,7 +109,7 @@ class DaemonRun:
     def __init__(self, config_path: Path, *extra: str):
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "app.cli", "record", "--headless", "--config", str(config_path), *extra],
+            [sys.executable, "-m", "app", "record", "--headless", "--config", str(config_path), *extra],
             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
             start_new_session=True)
         self.lines: list[str] = []

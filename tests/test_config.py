@@ -6,8 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from app.config import (ALICIA_D_TO_PIPER_FACTORS, CONFIG_DIR, ConfigError, load_config, parse_config,
-                        with_overrides)
+from app.config import ALICIA_D_TO_PIPER_FACTORS, CONFIG_DIR, ConfigError, load_config, parse_config, with_overrides
 
 
 def _sim_data() -> dict:

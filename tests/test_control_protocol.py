@@ -8,11 +8,11 @@ import socket
 import time
 
 import pytest
-
-from app.client import DaemonClient
-from app.commands import COMMANDS, SESSION_COMMANDS, CommandError, parse_request
-from app.control import MAX_LINE_BYTES, ControlError, send_command
 from fake_daemon import FakeDaemon
+
+from app.frontends.client import DaemonClient
+from app.frontends.control import MAX_LINE_BYTES, ControlError, send_command
+from app.recording.commands import COMMANDS, SESSION_COMMANDS, CommandError, parse_request
 
 
 def _connect(path) -> socket.socket:
@@ -190,7 +190,7 @@ def test_events_arrive_once_in_order_and_a_reconnect_gets_only_what_it_missed(tm
 
 
 def test_a_subscriber_told_how_many_events_it_missed_beyond_the_log(tmp_path):
-    from app.snapshot import EventLog
+    from app.recording.snapshot import EventLog
 
     log = EventLog(capacity=3)
     for i in range(10):

@@ -11,7 +11,6 @@ import subprocess
 import time
 
 import pytest
-
 from recording_helpers import DaemonRun, load_lerobot, sim_config, wait_until, write_sim_config
 
 
@@ -73,7 +72,7 @@ def small_tmpfs(tmp_path):
 
 
 def test_full_disk_gives_a_clear_error_and_keeps_saved_episodes(small_tmpfs):
-    from app.session import Session, State
+    from app.recording.session import Session, State
 
     config = sim_config(small_tmpfs)
     session = Session(config)
@@ -107,7 +106,7 @@ def test_full_disk_gives_a_clear_error_and_keeps_saved_episodes(small_tmpfs):
     assert "disk" in failure.lower() and "full" in failure.lower(), failure
     assert saved_before_failure >= 1
     # Every episode saved before the disk filled up is intact and loads after the start-up repair.
-    from app.datasets import repair_dataset
+    from app.datasets.repair import repair_dataset
 
     repair_dataset(config.raw_dir)
     raw = load_lerobot(config.raw_dir)

@@ -13,13 +13,14 @@ import sys
 import threading
 from dataclasses import replace
 
-from app.control import send_command
-from app.daemon import Daemon
 from recording_helpers import REPO, DaemonRun, load_lerobot, sim_config, wait_until, write_sim_config
+
+from app.frontends.control import send_command
+from app.frontends.daemon import Daemon
 
 
 def _ctl(socket_path, command):
-    out = subprocess.run([sys.executable, "-m", "app.cli", "ctl", command, "--socket", str(socket_path)],
+    out = subprocess.run([sys.executable, "-m", "app", "ctl", command, "--socket", str(socket_path)],
                          cwd=REPO, capture_output=True, text=True, timeout=30)
     assert out.returncode == 0, out.stderr
     return json.loads(out.stdout)
@@ -48,11 +49,8 @@ def test_daemon_socket_ctl_and_sigterm_saves(tmp_path):
         assert send_command(socket_path, "status")["activity"] == "busy"
         _ctl(socket_path, "save")
         run.wait_for(r"saved as index 0")
-
-        reply = send_command(socket_path, "status")
-        assert reply["saved_episodes"] == 1
-        bad = send_command(socket_path, "status")  # the socket survives malformed requests below
-        assert bad["ok"]
+        # The tick publishes its snapshot at the end of the tick that logged the save.
+        wait_until(lambda: send_command(socket_path, "status")["saved_episodes"] == 1, 5, what="the saved count")
 
         _ctl(socket_path, "start")
         run.wait_for(r"recording episode 2")
@@ -151,7 +149,7 @@ def test_estop_over_the_socket_is_sent_before_the_reply(tmp_path):
     thread.start()
     try:
         wait_until(lambda: daemon.session.state.value == "teleop", 90, what="engaged")
-        from app.client import DaemonClient
+        from app.frontends.client import DaemonClient
 
         client = DaemonClient(config.daemon.socket_path).start()
         assert client.wait_until(lambda c: c.connected and c.snapshot is not None, 10)

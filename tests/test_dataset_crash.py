@@ -25,24 +25,19 @@ import pytest
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from app.datasets import (  # noqa: E402
-    EpisodeDatasetWriter,
-    committed_episodes,
-    data_file_path,
-    read_info,
-    repair_dataset,
-    video_file_path,
-)
-from app.features import build_features, video_keys  # noqa: E402
-from app.standardize import (  # noqa: E402
+from app.datasets.features import build_features, video_keys  # noqa: E402
+from app.datasets.layout import committed_episodes, data_file_path, read_info, video_file_path
+from app.datasets.reader import read_episode
+from app.datasets.repair import repair_dataset
+from app.datasets.writer import EpisodeDatasetWriter
+from app.standardize.copy import (
     ISR_META_PATH,
     complete_pending,
-    every_nth_selector,
     pending_episodes,
-    read_episode,
     read_isr_meta,
     standardize_episode,
 )
+from app.standardize.selectors import every_nth_selector
 
 FPS = 30
 H, W = 48, 64
@@ -109,12 +104,12 @@ def _install_hook(stage: str) -> None:
     import lerobot.datasets.dataset_metadata as dataset_metadata
     import lerobot.datasets.dataset_writer as dataset_writer
 
-    import app.datasets
-    import app.standardize
+    import app.datasets.writer
+    import app.standardize.copy
 
     Writer, Meta = dataset_writer.DatasetWriter, dataset_metadata.LeRobotDatasetMetadata
     if stage in ("mid_add_frame", "first_episode_mid_add_frame"):
-        _after(app.datasets.EpisodeDatasetWriter, "add_frame", nth=FRAMES // 2)
+        _after(app.datasets.writer.EpisodeDatasetWriter, "add_frame", nth=FRAMES // 2)
     elif stage == "save_after_data_row_group":
         _after(Writer, "_save_episode_data")
     elif stage == "save_after_first_camera_video_moved":
@@ -132,11 +127,11 @@ def _install_hook(stage: str) -> None:
     elif stage == "finalize_episode_metadata_without_footer":
         _after(Meta, "_flush_metadata_buffer")
     elif stage == "standardize_mid_copy":
-        _after(app.datasets.EpisodeDatasetWriter, "add_frame", nth=4)
+        _after(app.datasets.writer.EpisodeDatasetWriter, "add_frame", nth=4)
     elif stage == "standardize_inside_isr_save":
         _after(dataset_metadata, "write_info")
     elif stage == "standardize_before_isr_json":
-        _instead(app.standardize, "_record_isr_meta", lambda *a, **k: None)
+        _instead(app.standardize.copy, "_record_isr_meta", lambda *a, **k: None)
     else:
         raise ValueError(stage)
 
@@ -163,7 +158,7 @@ def child_record_forever(root: str) -> None:
 @pytest.fixture(scope="module")
 def forkserver():
     ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(["lerobot.datasets", "app.datasets", "app.standardize"])
+    ctx.set_forkserver_preload(["lerobot.datasets", "app.datasets.writer", "app.standardize.copy"])
     return ctx
 
 

@@ -13,20 +13,18 @@ import pytest
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from app.datasets import (  # noqa: E402
-    DatasetIntegrityError,
-    DatasetMismatchError,
-    DiskFullError,
-    EpisodeDatasetWriter,
+from app.datasets.errors import DatasetIntegrityError, DatasetMismatchError, DiskFullError
+from app.datasets.features import ROBOT_TYPE, build_features, isr_features  # noqa: E402
+from app.datasets.layout import (
     committed_episodes,
     count_video_frames,
     episode_count,
     read_info,
-    repair_dataset,
     video_file_path,
     video_window,
 )
-from app.features import ROBOT_TYPE, build_features, isr_features  # noqa: E402
+from app.datasets.repair import repair_dataset
+from app.datasets.writer import EpisodeDatasetWriter
 
 FPS = 30
 H, W = 48, 64
@@ -206,7 +204,7 @@ def test_frames_dropped_by_the_encoder_are_refused(tmp_path):
     writer.open()
     for i in range(5):
         writer.add_frame(make_frame(i, 0))
-    writer._streaming_encoder()._dropped_frames["observation.images.wrist"] = 2
+    writer._ds.encoder._dropped_frames["observation.images.wrist"] = 2  # what lerobot counts when it drops
     with pytest.raises(DatasetIntegrityError, match="dropped"):
         writer.save()
     assert episode_count(root) == 0
@@ -343,7 +341,7 @@ def test_rolling_back_an_episode_of_a_multi_episode_session(tmp_path):
     finally:
         ds.finalize()
     assert len(list((root / "data").rglob("*.parquet"))) == 1
-    from app.standardize import read_episode
+    from app.datasets.reader import read_episode
 
     middle = read_episode(root, 1)  # its frames sit in the middle of a shared video file
     assert [round(f.mean() / 8) for f in middle.frames("observation.images.front")] == list(range(11))
@@ -359,9 +357,10 @@ def test_rolling_back_an_episode_of_a_multi_episode_session(tmp_path):
 
 
 def test_metadata_files_are_compacted_and_a_crash_mid_compaction_is_repaired(tmp_path, monkeypatch):
-    import app.datasets as datasets_module
+    import app.datasets.repair as repair_module
+    import app.datasets.writer as writer_module
 
-    monkeypatch.setattr(datasets_module, "COMPACT_AFTER_FILES", 3)
+    monkeypatch.setattr(writer_module, "COMPACT_AFTER_FILES", 3)
     root = tmp_path / "raw"
     writer = new_writer(root)
     for _ in range(5):
@@ -372,7 +371,7 @@ def test_metadata_files_are_compacted_and_a_crash_mid_compaction_is_repaired(tmp
 
     # A crash between replacing the first file and deleting the others leaves duplicates.
     before = {p: p.read_bytes() for p in sorted((root / "meta/episodes").rglob("*.parquet"))}
-    assert datasets_module.compact_episode_metadata(root) == len(before)
+    assert repair_module.compact_episode_metadata(root) == len(before)
     for path, content in before.items():
         if not path.exists():
             path.write_bytes(content)

@@ -1,10 +1,11 @@
 """The safety filter and the engage ramp: the follower never jumps and never leaves its limits."""
 
 import numpy as np
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from app.config import load_config
-from app.mapping import EngageRamp, JointMapping, SafetyFilter
+from app.recording.mapping import EngageRamp, JointMapping, SafetyFilter
 
 CONFIG = load_config()
 SAFETY = SafetyFilter(CONFIG.safety, CONFIG.gripper)

@@ -15,23 +15,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from app.cli import main
-from app.config import load_config
-from app.datasets import EpisodeDatasetWriter, committed_episodes, read_info
-from app.features import JOINT_NAMES
-from app.offline import (
-    DestinationError,
-    MissingFeatureError,
-    UnsupportedDatasetVersionError,
-    make_selector,
-    resample_dataset,
-    resolve_position_source,
-    staging_root,
-)
-from app.session import Session
-from app.standardize import read_isr_meta
 from recording_helpers import data_frame, load_lerobot, sim_config, video_stamps, wait_until
+
+from app.config import load_config
+from app.datasets.features import JOINT_NAMES
+from app.datasets.layout import committed_episodes, read_info
+from app.datasets.writer import EpisodeDatasetWriter
+from app.frontends.cli import main
+from app.recording.session import Session
+from app.standardize.copy import read_isr_meta
+from app.standardize.errors import MissingFeatureError
+from app.standardize.resample import DestinationError, UnsupportedDatasetVersionError, resample_dataset, staging_root
+from app.standardize.sources import make_selector, resolve_position_source
 
 REPO = Path(__file__).resolve().parents[1]
 STYLES = ("steady", "hesitant", "hurried")
@@ -145,7 +140,7 @@ def test_killed_run_resumes_to_the_same_copy(sim_dataset, parallel_copy, tmp_pat
     raw_dir, dst = sim_dataset / "raw", tmp_path / "killed"
     env = dict(os.environ, HF_HUB_OFFLINE="1", PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "resample", str(raw_dir), str(dst), "--workers", "2", "--no-progress"],
+        [sys.executable, "-m", "app", "resample", str(raw_dir), str(dst), "--workers", "2", "--no-progress"],
         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
     try:
         wait_until(lambda: proc.poll() is not None or (dst / "meta" / "info.json").exists()
@@ -218,7 +213,7 @@ def foreign(tmp_path_factory) -> Path:
 
 def test_foreign_dataset_uses_fk_and_frame_times(foreign, tmp_path):
     import isr
-    from app.standardize import read_episode
+    from app.datasets.reader import read_episode
 
     features = read_info(foreign)["features"]
     with pytest.raises(MissingFeatureError, match="observation.joints"):  # no default positions: it says what there is

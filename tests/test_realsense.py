@@ -14,8 +14,8 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import pytest
 import pyrealsense2 as rs
+import pytest
 
 from drivers.cameras import (
     Camera,

@@ -8,11 +8,10 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from recording_helpers import data_frame, load_lerobot, record_frames, sim_config, video_stamps, wait_until
 
-from app.datasets import DatasetMismatchError
-from app.session import Session, State
-from recording_helpers import (data_frame, load_lerobot, record_frames, sim_config, video_stamps,
-                                     wait_until)
+from app.datasets.errors import DatasetMismatchError
+from app.recording.session import Session, State
 
 
 def _run(session: Session):

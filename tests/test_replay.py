@@ -7,12 +7,11 @@ import json
 
 import numpy as np
 import pytest
+from recording_helpers import sim_config, wait_until
 
-from app.replay import ReplayError, load_plan, play, run_replay
-from app.rig import Rig
-from app.session import Session, State
-from recording_helpers import record_frames, sim_config, wait_until
-
+from app.recording.replay import ReplayError, load_plan, play, run_replay
+from app.recording.rig import Rig
+from app.recording.session import Session, State
 
 
 @pytest.fixture(scope="module")

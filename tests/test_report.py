@@ -7,10 +7,10 @@ import json
 
 import numpy as np
 import pytest
-
-from app.cli import main
-from app.report import build_report, ks_distance, parse_operators
 from test_offline_resample import STYLES, default_selector, recorded_sim_dataset, recorded_styles
+
+from app.frontends.cli import main
+from app.standardize.report import build_report, ks_distance, parse_operators
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 METHODS = ("isr_reference", "isr_constrained", "uniform", "equal_chord", "douglas_peucker")

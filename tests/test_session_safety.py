@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from app.config import load_config
-from app.mapping import JointMapping
-from app.session import Session, State
+from app.recording.mapping import JointMapping
+from app.recording.session import Session, State
 from drivers.alicia_d import LeaderSample
 from drivers.cameras import CameraFrame
 from drivers.piper import FollowerState

@@ -9,20 +9,19 @@ import pytest
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from app.datasets import EpisodeDatasetWriter, read_info  # noqa: E402
-from app.features import build_features  # noqa: E402
-from app.standardize import (  # noqa: E402
+from app.datasets.features import build_features  # noqa: E402
+from app.datasets.layout import read_info  # noqa: E402
+from app.datasets.reader import read_episode
+from app.datasets.writer import EpisodeDatasetWriter
+from app.standardize.copy import (
     ISR_META_PATH,
-    Selection,
     StandardizeOrderError,
     complete_pending,
-    default_isr_selector,
-    every_nth_selector,
     pending_episodes,
-    read_episode,
     read_isr_meta,
     standardize_episode,
 )
+from app.standardize.selectors import Selection, default_isr_selector, every_nth_selector
 
 FPS = 30
 H, W = 48, 64

@@ -19,15 +19,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from app.client import DaemonClient
-from app.config import load_config
-from app.control import send_command
-from app.snapshot import EpisodeView
-from app.tui.app import MainScreen, QuitDialog, StartupErrorScreen, TaskDialog, TeleopApp
-from app.tui.preview import build_preview, isr_params
-from app.tui.widgets import EpisodeTable, IsrPreviewPanel, JointPanel, MessageLog, StateBanner
 from fake_daemon import FakeDaemon, fake_rig, saved
+
+from app.config import load_config
+from app.frontends.client import DaemonClient
+from app.frontends.control import send_command
+from app.frontends.tui.app import MainScreen, QuitDialog, StartupErrorScreen, TaskDialog, TeleopApp
+from app.frontends.tui.preview import build_preview, isr_params
+from app.frontends.tui.widgets import EpisodeTable, IsrPreviewPanel, JointPanel, MessageLog, StateBanner
+from app.recording.snapshot import EpisodeView
 
 SIZE = (150, 46)
 
@@ -244,7 +244,7 @@ async def test_connection_loss_is_shown_and_the_screen_reattaches(tmp_path):
 
 # --------------------------------------------------------------------------- views
 def test_limit_levels_by_share_of_the_range():
-    from app.tui.widgets import limit_level
+    from app.frontends.tui.widgets import limit_level
 
     assert limit_level(0.0, -1.0, 1.0) == "ok"
     assert limit_level(0.9, -1.0, 1.0) == "near"  # 5 % of the range from the limit
@@ -256,7 +256,7 @@ def test_limit_levels_by_share_of_the_range():
 def test_episode_rows_name_the_copy_being_written():
     from fake_daemon import FakeBackend
 
-    from app.tui.widgets import episode_rows
+    from app.frontends.tui.widgets import episode_rows
 
     snapshot = FakeBackend("saved").snapshot()
     snapshot = dataclasses.replace(snapshot, episodes=snapshot.episodes + (saved(3, 2, 300, None),),
@@ -266,7 +266,7 @@ def test_episode_rows_name_the_copy_being_written():
 
 
 def test_alerts_say_what_to_do():
-    from app.health import rig_alerts, rig_rows
+    from app.recording.health import rig_alerts, rig_rows
 
     config = load_config()
     rig = fake_rig("camera_fault", leader_stale=True)
@@ -309,8 +309,8 @@ def keys_without_idle_wait(monkeypatch):
 
 @run_async
 async def test_full_collection_on_the_simulated_rig(tmp_path, keys_without_idle_wait):
-    from app.daemon import Daemon
-    from app.standardize import read_episode
+    from app.datasets.reader import read_episode
+    from app.frontends.daemon import Daemon
 
     config = live_config(tmp_path)
     daemon = Daemon(config, launched_by="tui")

@@ -9,17 +9,18 @@ import asyncio
 import os
 import sys
 
-from app.client import DaemonClient
-from app.control import send_command, socket_is_live
-from app.tui.app import QuitDialog, TeleopApp
 from recording_helpers import REPO, TerminalProcess, load_lerobot, wait_until, write_sim_config
+
+from app.frontends.client import DaemonClient
+from app.frontends.control import send_command, socket_is_live
+from app.frontends.tui.app import QuitDialog, TeleopApp
 
 
 def test_killing_the_tui_leaves_the_recording_running_and_a_new_tui_attaches(tmp_path):
     root = tmp_path / "data"
     config_path = write_sim_config(tmp_path / "rig.toml", root, f"tui-kill-{os.getpid()}")
     socket_path = tmp_path / f"tui-kill-{os.getpid()}.sock"
-    tui = TerminalProcess([sys.executable, "-m", "app.cli", "tui", "--config", str(config_path)], cwd=REPO)
+    tui = TerminalProcess([sys.executable, "-m", "app", "tui", "--config", str(config_path)], cwd=REPO)
     daemon_pid = None
     try:
         wait_until(lambda: socket_path.exists() and socket_is_live(socket_path), 90, what="the daemon's socket")

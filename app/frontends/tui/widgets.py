@@ -18,8 +18,8 @@ from textual.reactive import reactive
 from textual.widgets import ProgressBar, Static
 from textual_plotext import PlotextPlot
 
-from app.snapshot import DeviceRow
-from app.tui.preview import IsrPreview
+from app.frontends.tui.preview import IsrPreview
+from app.recording.snapshot import DeviceRow
 
 STATE_LABELS = {
     "connecting": "CONNECTING…",

@@ -22,15 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
-from app.datasets import committed_episodes
-from app.offline import (
-    MissingFeatureError,
-    OfflineSelector,
-    SourceDatasetError,
-    episode_timestamps,
-    read_source_info,
-)
-from app.standardize import read_episode
+from app.datasets.layout import committed_episodes
+from app.datasets.reader import read_episode
+from app.standardize.errors import MissingFeatureError
+from app.standardize.resample import SourceDatasetError, read_source_info
+from app.standardize.signals import episode_times
+from app.standardize.sources import OfflineSelector
 
 RAW_KEY = "all_frames"
 METHOD_COLORS = {
@@ -213,7 +210,8 @@ def analyse_episode(root: Path, episode_index: int, selector: OfflineSelector, m
     episode = read_episode(root, episode_index)
     positions = selector.source.positions(episode)
     gripper = selector.source.gripper(episode)
-    timestamps, _ = episode_timestamps(episode, selector.use_capture_times)
+    timestamps, _ = episode_times(episode.columns, episode.length, episode.fps,
+                                  use_capture_times=selector.use_capture_times)
     indices, summaries = {}, {}
     for method in methods:
         idx = np.asarray(method.select(positions, timestamps, gripper), dtype=np.int64)
@@ -247,7 +245,8 @@ def build_report(
     methods = methods_for(selector, uniform_step=uniform_step, chord_m=chord_m, dp_epsilon_m=dp_epsilon_m)
     label_operator, operator_source = _operator_labeller(root, info, operator_field, operators)
     episodes = [analyse_episode(root, k, selector, methods, label_operator) for k in range(count)]
-    time_source = episode_timestamps(read_episode(root, 0), selector.use_capture_times)[1]
+    first = read_episode(root, 0)
+    time_source = episode_times(first.columns, first.length, first.fps, use_capture_times=selector.use_capture_times)[1]
 
     keys = [m.key for m in methods]
     per_method = {}

@@ -5,36 +5,11 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import sys
 from pathlib import Path
 
 from app.config import ConfigError, load_config, with_overrides
-
-LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
-
-
-def _setup_logging(verbose: bool) -> None:
-    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, format=LOG_FORMAT)
-    # Datasets live on local disk: never reach for the Hub, and no per-save progress bars.
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    os.environ.setdefault("HF_DATASETS_DISABLE_PROGRESS_BARS", "1")
-    # Third-party chatter (datasets, PyAV, numba) is not the operator's concern.
-    for noisy in ("numba", "datasets", "urllib3", "huggingface_hub", "PIL", "fsspec", "libav",
-                  "lerobot.configs.video"):
-        logging.getLogger(noisy).setLevel(logging.WARNING)
-    quiet_ffmpeg()
-
-
-def quiet_ffmpeg() -> None:
-    """libx264 prints per-stream statistics at INFO through FFmpeg's own logger on every close."""
-    try:
-        import av
-
-        av.logging.set_level(av.logging.ERROR)
-        av.logging.set_libav_level(av.logging.ERROR)
-    except ImportError:
-        pass
+from app.startup import configure_process
 
 
 def _config_from(args) -> "object":
@@ -55,15 +30,15 @@ def _cmd_record(args) -> int:
         print("error: `record` runs the headless daemon; pass --headless (the TUI is `isr-teleop tui`)",
               file=sys.stderr)
         return 2
-    from app.daemon import run_daemon
+    from app.frontends.daemon import run_daemon
 
     config = _with_socket(_config_from(args), args.socket)
     return run_daemon(config, episodes=args.episodes, launched_by=args.launched_by)
 
 
 def _cmd_ctl(args) -> int:
-    from app.commands import COMMANDS
-    from app.control import ControlError, send_command
+    from app.frontends.control import ControlError, send_command
+    from app.recording.commands import COMMANDS
 
     path = Path(args.socket) if args.socket else load_config(args.config).daemon.socket_path
     spec = COMMANDS[args.command]
@@ -81,7 +56,7 @@ def _cmd_ctl(args) -> int:
 
 def _ctl_subscribe(path: Path, request: dict, count: int | None) -> int:
     """Prints the stream as JSON lines until Ctrl-C or ``count`` lines."""
-    from app.control import connect, encode
+    from app.frontends.control import connect, encode
 
     with connect(path, 5.0) as sock:
         sock.settimeout(None)
@@ -97,7 +72,7 @@ def _ctl_subscribe(path: Path, request: dict, count: int | None) -> int:
 
 
 def _cmd_replay(args) -> int:
-    from app.replay import run_replay
+    from app.recording.replay import run_replay
 
     config = _config_from(args)
     return run_replay(config, root=Path(args.root), name=args.name, episode=args.episode, copy=args.copy,
@@ -105,7 +80,7 @@ def _cmd_replay(args) -> int:
 
 
 def _cmd_tui(args) -> int:
-    from app.tui.app import run_tui
+    from app.frontends.tui.app import run_tui
 
     if args.attach:
         socket_path = Path(args.socket) if args.socket else load_config(args.config).daemon.socket_path
@@ -115,13 +90,13 @@ def _cmd_tui(args) -> int:
 
 
 def _cmd_demo(args) -> int:
-    from app.demo import run_demo
+    from app.frontends.demo import run_demo
 
     return run_demo(config_path=args.config, root=args.root, episodes=args.episodes)
 
 
 def _position_source_from(args, features: dict):
-    from app.offline import parse_slice, resolve_position_source
+    from app.standardize.sources import parse_slice, resolve_position_source
 
     return resolve_position_source(
         features,
@@ -136,7 +111,7 @@ def _position_source_from(args, features: dict):
 
 
 def _selector_from(args, features: dict):
-    from app.offline import isr_settings_from_config, make_selector
+    from app.standardize.sources import isr_settings_from_config, make_selector
 
     settings = isr_settings_from_config(load_config(args.config), args.task)
     return make_selector(
@@ -146,7 +121,7 @@ def _selector_from(args, features: dict):
 
 
 def _cmd_resample(args) -> int:
-    from app.offline import default_worker_count, read_source_info, resample_dataset
+    from app.standardize.resample import default_worker_count, read_source_info, resample_dataset
 
     try:
         info = read_source_info(args.src)
@@ -188,11 +163,11 @@ def _cmd_resample(args) -> int:
 
 
 def _cmd_report(args) -> int:
-    from app.report import build_report, find_dataset, parse_operators
+    from app.standardize.report import build_report, find_dataset, parse_operators
 
     try:
         root = find_dataset(args.root)
-        from app.offline import read_source_info
+        from app.standardize.resample import read_source_info
 
         info = read_source_info(root)
         selector = _selector_from(args, info["features"])
@@ -317,7 +292,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _add_ctl(sub) -> None:
     """`isr-teleop ctl <command>`: one sub-command per entry of the daemon's command table."""
-    from app.commands import COMMANDS
+    from app.recording.commands import COMMANDS
 
     ctl = sub.add_parser("ctl", help="send a command to a running daemon",
                          description="Send one command to the recording daemon and print its JSON reply.")
@@ -345,15 +320,15 @@ def _add_ctl(sub) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    _setup_logging(args.verbose)
+    configure_process(logging.DEBUG if args.verbose else logging.INFO)
     try:
         return args.func(args)
     except ConfigError as exc:
         print(f"config error: {exc}", file=sys.stderr)
         return 2
     except Exception as exc:  # noqa: BLE001 - known operator-facing errors get one clear line
-        from app.control import ControlError
-        from app.datasets import DatasetError
+        from app.datasets.errors import DatasetError
+        from app.frontends.control import ControlError
         from drivers.alicia_d import AliciaDError
         from drivers.cameras import CameraError
         from drivers.piper import PiperError

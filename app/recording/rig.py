@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from app.config import RigConfig
-from app.mapping import JointMapping
+from app.recording.mapping import JointMapping
 from drivers.alicia_d import AliciaD, AliciaDConfig
 from drivers.cameras import Camera, CameraConfig
 from drivers.piper import Piper, PiperConfig

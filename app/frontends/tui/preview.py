@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from app.config import ISRSettings
-from app.features import (
+from app.datasets.features import (
     CAPTURE_TIME_KEY,
     EE_POS_KEY,
     GRIPPER_STATE_COLUMN,
@@ -115,7 +115,8 @@ def params_from_meta(meta: dict) -> ISRParams:
 def load_preview(raw_dir: str | Path, isr_dir: str | Path, episode_index: int, *,
                  gripper_max_m: float) -> IsrPreview:
     """Reads episode ``episode_index`` from both datasets (its standardized copy must be finished)."""
-    from app.standardize import read_episode, read_isr_meta
+    from app.datasets.reader import read_episode
+    from app.standardize.copy import read_isr_meta
 
     raw = read_episode(raw_dir, episode_index)
     copy = read_episode(isr_dir, episode_index)

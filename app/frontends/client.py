@@ -18,8 +18,8 @@ import time
 from concurrent.futures import Future
 from pathlib import Path
 
-from app.control import encode
-from app.snapshot import Event, Snapshot
+from app.frontends.control import encode
+from app.recording.snapshot import Event, Snapshot
 
 log = logging.getLogger(__name__)
 

@@ -22,16 +22,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.commands import SESSION_COMMANDS
 from app.config import RigConfig
-from app.features import build_features, ROBOT_TYPE
-from app.health import rig_alerts
-from app.isr_worker import StandardizedCopyWorker
-from app.mapping import EngageRamp, SafetyFilter
-from app.recorder import EpisodeOutcome, RecorderThread
-from app.rig import Rig
-from app.snapshot import DeviceRow, EpisodeView, EventLog, Snapshot
-from app.timing import EpisodeTiming
+from app.datasets import lerobot_api
+from app.datasets.features import ROBOT_TYPE, build_features
+from app.recording.commands import SESSION_COMMANDS
+from app.recording.health import rig_alerts
+from app.recording.mapping import EngageRamp, SafetyFilter
+from app.recording.recorder import EpisodeOutcome, RecorderThread
+from app.recording.rig import Rig
+from app.recording.snapshot import DeviceRow, EpisodeView, EventLog, Snapshot
+from app.recording.timing import EpisodeTiming
+from app.standardize.worker import StandardizedCopyWorker
 
 log = logging.getLogger(__name__)
 
@@ -150,9 +151,11 @@ class Session:
     def open_writers(self) -> None:
         # Importing lerobot (torch, datasets) takes seconds of GIL; do it before the tick runs,
         # not in the writer thread at the first episode.
-        import lerobot.datasets.lerobot_dataset  # noqa: F401
+        lerobot_api.import_dataset_stack()
 
-        from app.datasets import DatasetMismatchError, describe_mismatch, read_info, repair_dataset
+        from app.datasets.errors import DatasetMismatchError
+        from app.datasets.layout import describe_mismatch, read_info
+        from app.datasets.repair import repair_dataset
 
         cfg = self.config
         for directory in (cfg.raw_dir, cfg.isr_dir):
@@ -613,7 +616,7 @@ class Session:
             self._say(f"standardized copy failed: {self.copier.errors.pop(0)}")
 
     def _write_timing(self, outcome: EpisodeOutcome) -> None:
-        from app.episode_log import record_episode_timing
+        from app.datasets.recording_meta import record_episode_timing
 
         try:
             record_episode_timing(self.config.raw_dir, outcome.episode_index, outcome.timing or {},

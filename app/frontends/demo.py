@@ -17,13 +17,15 @@ from pathlib import Path
 import numpy as np
 
 from app.config import load_config, with_overrides
-from app.episode_log import read_recording_meta
+from app.frontends.daemon_process import daemon_command
+from app.datasets.recording_meta import read_recording_meta
 
 
 def _load_dataset(path: Path):
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    from app.datasets import _quiet_torchcodec_warning
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from app.datasets.lerobot_api import quiet_torchcodec_warning as _quiet_torchcodec_warning
 
     _quiet_torchcodec_warning()  # lerobot falls back to PyAV; its long traceback is noise here
 
@@ -82,14 +84,12 @@ def run_demo(*, config_path: Path | None = None, root: Path | None = None, episo
     name = time.strftime("demo-%Y%m%d-%H%M%S")
     config = with_overrides(config, root=root or config.dataset.root, name=name)
     socket_path = Path(tempfile.gettempdir()) / f"isr-teleop-{os.getpid()}.sock"
-    cmd = [sys.executable, "-m", "app.cli", "record", "--headless", "--episodes", str(episodes),
-           "--root", str(config.dataset.root), "--name", name, "--socket", str(socket_path)]
-    if config_path is not None:
-        cmd += ["--config", str(config_path)]
+    cmd = daemon_command(config_path=config_path, root=config.dataset.root, name=name, socket_path=socket_path,
+                         episodes=episodes)
     print(f"Recording {episodes} episodes on the simulated rig (one per operator style) ...", flush=True)
     print("  $ isr-teleop " + " ".join(cmd[3:]), flush=True)
     started = time.monotonic()
-    result = subprocess.run(cmd, cwd=Path(__file__).resolve().parents[1])
+    result = subprocess.run(cmd)
     if result.returncode != 0:
         print(f"error: the recording daemon exited with status {result.returncode}", file=sys.stderr)
         return result.returncode

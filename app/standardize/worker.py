@@ -18,6 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from app.config import ISRSettings
+from app.datasets import lerobot_api
+from app.startup import configure_process
 
 log = logging.getLogger(__name__)
 
@@ -43,13 +45,10 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
     # decides when this worker stops (after the pending copies), so the worker ignores them.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    configure_process(log_level=None)
     # Import everything (torch, lerobot) now, at start-up, not during a recording.
-    import lerobot.datasets.lerobot_dataset  # noqa: F401
-
-    from app.cli import quiet_ffmpeg
-    from app.standardize import complete_pending
-
-    quiet_ffmpeg()
+    lerobot_api.import_dataset_stack()
+    from app.standardize.copy import complete_pending
 
     selector = isr_selector(isr, gripper_max_m=gripper_max_m)
     writer_kwargs = {"encoder_threads": encoder_threads, "crf": crf, "preset": preset}
@@ -98,7 +97,7 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
 def isr_selector(isr: ISRSettings, *, gripper_max_m: float):
     """The configured ISR run on a raw episode: EE positions, the gripper signal, capture times."""
     import isr as isr_lib
-    from app.standardize import default_isr_selector
+    from app.standardize.selectors import default_isr_selector
 
     params = isr_lib.ISRParams(d_target=isr.d_target, lambda_vel=isr.lambda_vel, lambda_acc=isr.lambda_acc,
                                gripper_threshold=isr.gripper_threshold,

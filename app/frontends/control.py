@@ -32,8 +32,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
-from app.commands import COMMANDS, CommandError, CommandSpec, parse_request
-from app.snapshot import EventLog, Snapshot
+from app.recording.commands import COMMANDS, CommandError, CommandSpec, parse_request
+from app.recording.snapshot import EventLog, Snapshot
 
 log = logging.getLogger(__name__)
 

@@ -20,13 +20,13 @@ import threading
 import time
 import uuid
 
-from app.commands import COMMANDS, PROTOCOL_VERSION, CommandSpec
 from app.config import RigConfig
-from app.control import ControlServer
-from app.health import rig_rows
-from app.scheduling import SchedulingReport, schedule_threads
-from app.session import Session, State
-from app.snapshot import Snapshot
+from app.frontends.control import ControlServer
+from app.recording.commands import COMMANDS, PROTOCOL_VERSION, CommandSpec
+from app.recording.health import rig_rows
+from app.recording.scheduling import SchedulingReport, schedule_threads
+from app.recording.session import Session, State
+from app.recording.snapshot import Snapshot
 
 log = logging.getLogger(__name__)
 

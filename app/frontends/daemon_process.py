@@ -12,19 +12,18 @@ import sys
 import time
 from pathlib import Path
 
-from app.control import socket_is_live
+from app.frontends.control import socket_is_live
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
 # Lines of the daemon's output that say why it could not run (the CLI's one-line errors).
 ERROR_PREFIXES = ("config error:", "rig error:", "dataset error:", "error:")
 
 
 def daemon_command(*, config_path: Path | None, root: Path, name: str, socket_path: Path,
                    episodes: int | None = None, launched_by: str = "cli") -> list[str]:
-    cmd = [sys.executable, "-m", "app.cli", "record", "--headless", "--root", str(root), "--name", name,
+    cmd = [sys.executable, "-m", "app", "record", "--headless", "--root", str(root), "--name", name,
            "--socket", str(socket_path), "--launched-by", launched_by]
     if config_path is not None:
-        cmd += ["--config", str(config_path)]
+        cmd += ["--config", str(Path(config_path).resolve())]
     if episodes is not None:
         cmd += ["--episodes", str(episodes)]
     return cmd
@@ -45,7 +44,7 @@ class DaemonProcess:
         with open(self.log_path, "ab") as log_file:
             self._log_offset = log_file.tell()
             env = dict(os.environ, PYTHONUNBUFFERED="1")
-            self.proc = subprocess.Popen(self.command, cwd=REPO_ROOT, stdin=subprocess.DEVNULL, stdout=log_file,
+            self.proc = subprocess.Popen(self.command, stdin=subprocess.DEVNULL, stdout=log_file,
                                          stderr=subprocess.STDOUT, env=env, start_new_session=True)
         return self
 

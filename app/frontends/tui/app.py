@@ -32,9 +32,9 @@ from textual.containers import Horizontal, Vertical
 from textual.screen import ModalScreen, Screen
 from textual.widgets import Button, Footer, Header, Input, Label, ProgressBar, Static
 
-from app.client import DaemonClient, NotConnectedError
-from app.tui.preview import IsrPreview, load_preview
-from app.tui.widgets import (
+from app.frontends.client import DaemonClient, NotConnectedError
+from app.frontends.tui.preview import IsrPreview, load_preview
+from app.frontends.tui.widgets import (
     AlertBar,
     CopyProgress,
     EpisodeTable,
@@ -704,8 +704,8 @@ def terminal_kept_for_textual(log_path: Path):
 def run_tui(*, socket_path: Path, attach: bool, config=None, config_path: Path | None = None) -> int:
     """`isr-teleop tui`: attaches to the daemon on ``socket_path``, starting one with ``config`` first
     unless ``attach`` is set or a daemon already listens there."""
-    from app.control import socket_is_live
-    from app.daemon_process import DaemonProcess, daemon_command
+    from app.frontends.control import socket_is_live
+    from app.frontends.daemon_process import DaemonProcess, daemon_command
 
     daemon = None
     if attach:

@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from app.config import RigConfig
-from app.features import JOINT_NAMES as ACTION_NAMES
-from app.mapping import EngageRamp, SafetyFilter
-from app.rig import Rig
+from app.datasets.features import JOINT_NAMES as ACTION_NAMES
+from app.recording.mapping import EngageRamp, SafetyFilter
+from app.recording.rig import Rig
 
 log = logging.getLogger(__name__)
 

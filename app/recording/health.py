@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 
-from app.snapshot import DeviceRow
+from app.recording.snapshot import DeviceRow
 
 JOINT_FEEDBACK_ID = 0x2A5  # the follower's first joint-feedback frame: its rate is the feedback rate
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from app.datasets import EpisodeDatasetWriter
+from app.datasets.writer import EpisodeDatasetWriter
 
 log = logging.getLogger(__name__)
 

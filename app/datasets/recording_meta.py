@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from app.datasets import atomic_write_json
+from app.datasets.storage import atomic_write_json
 
 RECORDING_META = Path("meta") / "recording.json"
 

@@ -1,0 +1,288 @@
+"""The one boundary to lerobot's internals.
+
+Everything of lerobot the product uses beyond ``LeRobotDataset(...)`` goes through this module:
+lerobot's writer and its metadata class, its streaming encoder's queues, the rules that edit a
+dataset (file numbering, stats aggregation). lerobot 0.6.x keeps these private or undocumented,
+so a release may rename them; here a missing name is a hard :class:`LerobotContractError` naming
+it (never a silent default), and ``tests/test_lerobot_contract.py`` checks every name and
+signature listed in :data:`CONTRACT`, so an upgrade fails in CI, not at an operator's save.
+
+lerobot (and with it torch) is imported lazily, when a function here is first called: reading and
+repairing a dataset need only pyarrow and PyAV.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import re
+from pathlib import Path
+
+from app.datasets.errors import DatasetError, DatasetIntegrityError
+
+SUPPORTED_LEROBOT = "0.6"
+SUPPORTED_CODEBASE_VERSION = "v3.0"
+
+# tempfile.mkdtemp(dir=root) names of lerobot's streaming encoder (tmpXXXXXXXX): what a killed
+# writer leaves in the dataset directory.
+ENCODER_TEMP_DIR = re.compile(r"^tmp[a-z0-9_]{8}$")
+
+
+class LerobotContractError(DatasetError):
+    """The installed lerobot lacks a name this product relies on (a lerobot upgrade renamed it)."""
+
+
+# What the product uses, by module: attribute name -> the parameter names it must accept (None: an
+# attribute, not called with arguments by the product). The contract test checks them all.
+CONTRACT: dict[str, dict[str, tuple[str, ...] | None]] = {
+    "lerobot.datasets.dataset_metadata": {
+        "CODEBASE_VERSION": None,
+        "LeRobotDatasetMetadata": ("repo_id", "root"),
+        "LeRobotDatasetMetadata.create": ("repo_id", "fps", "features", "robot_type", "root", "use_videos"),
+        "LeRobotDatasetMetadata._load_metadata": (),
+    },
+    "lerobot.datasets.io_utils": {
+        "load_info": ("local_dir",),
+        "load_stats": ("local_dir",),
+        "load_tasks": ("local_dir",),
+    },
+    "lerobot.datasets.utils": {
+        "check_version_compatibility": ("repo_id", "version_to_check", "current_version"),
+        "update_chunk_file_indices": ("chunk_idx", "file_idx", "chunks_size"),
+        "serialize_dict": ("stats",),
+    },
+    "lerobot.datasets.compute_stats": {
+        "aggregate_stats": ("stats_list",),
+    },
+    "lerobot.datasets.dataset_writer": {
+        "DatasetWriter": ("meta", "root", "rgb_encoder", "depth_encoder", "encoder_threads", "batch_encoding_size",
+                          "streaming_encoder", "initial_frames"),
+        "DatasetWriter.add_frame": ("frame",),
+        "DatasetWriter.save_episode": (),
+        "DatasetWriter.clear_episode_buffer": (),
+        "DatasetWriter.finalize": (),
+        "embed_images": ("dataset",),
+    },
+    "lerobot.datasets.video_utils": {
+        "StreamingVideoEncoder": ("fps", "rgb_encoder", "queue_maxsize", "encoder_threads"),
+    },
+    "lerobot.configs": {
+        "RGBEncoderConfig": ("vcodec", "crf", "preset", "g"),
+    },
+}
+# Attributes of lerobot objects (set at run time, so absent from the classes) the product reads.
+INSTANCE_ATTRIBUTES = {
+    "LeRobotDatasetMetadata": ("_version", "latest_episode"),
+    "DatasetWriter": ("_streaming_encoder",),
+    "StreamingVideoEncoder": ("_frame_queues", "_threads", "_dropped_frames"),
+}
+
+
+def _module(name: str):
+    try:
+        return importlib.import_module(name)
+    except ImportError as exc:
+        raise LerobotContractError(f"lerobot module {name} cannot be imported ({exc}); this product needs lerobot "
+                                   f"{SUPPORTED_LEROBOT}.x") from exc
+
+
+def lerobot_name(module: str, dotted: str):
+    """``module.dotted`` (a function, class or class attribute), or LerobotContractError."""
+    value = _module(module)
+    for part in dotted.split("."):
+        try:
+            value = getattr(value, part)
+        except AttributeError:
+            raise LerobotContractError(f"{module}.{dotted} is missing in the installed lerobot; this product "
+                                       f"was written against lerobot {SUPPORTED_LEROBOT}.x") from None
+    return value
+
+
+def attribute(obj, name: str):
+    """``obj.name`` of a lerobot object, or LerobotContractError: never a silent default."""
+    try:
+        return getattr(obj, name)
+    except AttributeError:
+        raise LerobotContractError(f"{type(obj).__module__}.{type(obj).__qualname__} has no attribute {name!r} in "
+                                   f"the installed lerobot (written against {SUPPORTED_LEROBOT}.x)") from None
+
+
+# ── process set-up ──────────────────────────────────────────────────────────────────────
+
+
+def quiet_torchcodec_warning() -> None:
+    """torchcodec cannot load without system FFmpeg libs and logs a long traceback on every
+    import; lerobot falls back to PyAV, which is what this product uses anyway."""
+
+    class _Filter(logging.Filter):
+        def filter(self, record: logging.LogRecord) -> bool:
+            return "torchcodec" not in record.getMessage()
+
+    logging.getLogger("lerobot.utils.import_utils").addFilter(_Filter())
+
+
+def import_dataset_stack() -> None:
+    """Imports lerobot's dataset stack (torch, HF datasets: seconds of interpreter time) now, so it
+    does not happen later inside a time-critical thread."""
+    quiet_torchcodec_warning()
+    _module("lerobot.datasets.lerobot_dataset")
+
+
+def skip_embedding_without_images() -> None:
+    """lerobot 0.6.1 runs `embed_images` on every saved episode: a per-row `datasets.map` that
+    costs about 1 ms a frame even when no column holds an image (ours are all video), so save()
+    grew to 10 s for a 5-minute episode. Skip it when there is nothing to embed. Process-wide:
+    it replaces the function in lerobot's writer module."""
+    import datasets
+
+    dataset_writer = _module("lerobot.datasets.dataset_writer")
+    original = lerobot_name("lerobot.datasets.dataset_writer", "embed_images")
+    if getattr(original, "skips_without_images", False):
+        return
+
+    def has_images(feature) -> bool:
+        if isinstance(feature, datasets.Image):
+            return True
+        if isinstance(feature, dict):
+            return any(has_images(f) for f in feature.values())
+        if isinstance(feature, (list, tuple)):
+            return any(has_images(f) for f in feature)
+        inner = getattr(feature, "feature", None)
+        return inner is not None and has_images(inner)
+
+    def embed_images(dataset):
+        return original(dataset) if has_images(dict(dataset.features)) else dataset
+
+    embed_images.skips_without_images = True
+    dataset_writer.embed_images = embed_images
+
+
+# ── writing ─────────────────────────────────────────────────────────────────────────────
+
+
+def rgb_encoder_config(*, vcodec: str, crf: int | None, preset, gop: int):
+    return lerobot_name("lerobot.configs", "RGBEncoderConfig")(vcodec=vcodec, crf=crf, preset=preset, g=gop)
+
+
+def create_metadata(*, repo_id: str, fps: int, features: dict, robot_type: str, root: Path):
+    return lerobot_name("lerobot.datasets.dataset_metadata", "LeRobotDatasetMetadata").create(
+        repo_id=repo_id, fps=fps, features=features, robot_type=robot_type, root=root, use_videos=True)
+
+
+_APPEND_ONLY_METADATA = None
+
+
+def append_only_metadata(repo_id: str, root: Path, newest_episode_rows):
+    """LeRobotDatasetMetadata that loads only the newest meta/episodes file (``newest_episode_rows(root)``).
+
+    lerobot's writer needs nothing but the last episode's row (to continue file and frame
+    numbering). Loading every row, as LeRobotDataset.resume() does, goes through the HF
+    `datasets` cache: with hundreds of one-episode files that takes seconds per resume and writes a
+    fresh full copy of meta/episodes under ~/.cache on every new episode.
+    """
+    global _APPEND_ONLY_METADATA
+    if _APPEND_ONLY_METADATA is None:
+        import datasets
+
+        metadata_class = lerobot_name("lerobot.datasets.dataset_metadata", "LeRobotDatasetMetadata")
+        codebase_version = lerobot_name("lerobot.datasets.dataset_metadata", "CODEBASE_VERSION")
+        load_info = lerobot_name("lerobot.datasets.io_utils", "load_info")
+        load_stats = lerobot_name("lerobot.datasets.io_utils", "load_stats")
+        load_tasks = lerobot_name("lerobot.datasets.io_utils", "load_tasks")
+        check_version = lerobot_name("lerobot.datasets.utils", "check_version_compatibility")
+        lerobot_name("lerobot.datasets.dataset_metadata", "LeRobotDatasetMetadata._load_metadata")
+
+        class AppendOnlyMetadata(metadata_class):
+            def _load_metadata(self):
+                self.info = load_info(self.root)
+                check_version(self.repo_id, attribute(self, "_version"), codebase_version)
+                self.tasks = load_tasks(self.root) if self.total_tasks > 0 else None
+                self.stats = load_stats(self.root)
+                self.episodes = None
+                if self.total_episodes > 0:
+                    table = self.newest_episode_rows(self.root)
+                    last = table.column("episode_index").to_pylist()[-1]
+                    if last != self.total_episodes - 1:
+                        raise DatasetIntegrityError(
+                            f"{self.root}: info.json counts {self.total_episodes} episodes but the newest "
+                            f"metadata file ends at episode {last}; run repair_dataset() first"
+                        )
+                    self.episodes = datasets.Dataset(datasets.table.InMemoryTable(table))
+
+        _APPEND_ONLY_METADATA = AppendOnlyMetadata
+    cls = type("AppendOnlyMetadataFor", (_APPEND_ONLY_METADATA,),
+               {"newest_episode_rows": staticmethod(newest_episode_rows)})
+    return cls(repo_id, root)
+
+
+class WriterSession:
+    """One lerobot writer session: the dataset metadata, lerobot's DatasetWriter on it, and its
+    streaming encoder (whose queues the product watches for back-pressure and dropped frames)."""
+
+    def __init__(self, meta, writer, encoder):
+        self.meta = meta
+        self.writer = writer
+        self.encoder = encoder
+
+    def add_frame(self, frame: dict) -> None:
+        self.writer.add_frame(frame)
+
+    def save_episode(self) -> None:
+        self.writer.save_episode()
+
+    def clear_episode_buffer(self) -> None:
+        self.writer.clear_episode_buffer()
+
+    def finalize(self) -> None:
+        self.writer.finalize()
+
+    @property
+    def latest_episode(self) -> dict:
+        """The metadata row lerobot wrote last (chunk and file indices of its files)."""
+        return attribute(self.meta, "latest_episode") or {}
+
+    def encoder_backlog(self) -> list[tuple[int, int, bool]]:
+        """Per camera: (frames queued, queue size, encoder thread alive)."""
+        queues = attribute(self.encoder, "_frame_queues")
+        threads = attribute(self.encoder, "_threads")
+        out = []
+        for key, q in queues.items():
+            thread = threads.get(key)
+            out.append((q.qsize(), q.maxsize, thread is None or thread.is_alive()))
+        return out
+
+    def dropped_frames(self) -> dict[str, int]:
+        """Frames lerobot's encoder dropped per camera (its queue stayed full for 0.1 s)."""
+        return {k: v for k, v in attribute(self.encoder, "_dropped_frames").items() if v}
+
+
+def open_writer(meta, *, encoder_config, encoder_threads: int | None, queue_maxsize: int) -> WriterSession:
+    """lerobot's own writer (what LeRobotDataset.create/resume wrap) on `meta`, with streaming encoding."""
+    skip_embedding_without_images()
+    encoder = lerobot_name("lerobot.datasets.video_utils", "StreamingVideoEncoder")(
+        fps=meta.fps, rgb_encoder=encoder_config, queue_maxsize=queue_maxsize, encoder_threads=encoder_threads)
+    writer = lerobot_name("lerobot.datasets.dataset_writer", "DatasetWriter")(
+        meta=meta, root=meta.root, rgb_encoder=encoder_config, depth_encoder=None, encoder_threads=encoder_threads,
+        batch_encoding_size=1, streaming_encoder=encoder, initial_frames=meta.total_frames)
+    # The writer must hand frames to the encoder given here: what back-pressure and the drop check watch.
+    if attribute(writer, "_streaming_encoder") is not encoder:
+        raise LerobotContractError("lerobot's DatasetWriter does not use the streaming encoder it was given")
+    return WriterSession(meta, writer, encoder)
+
+
+# ── editing rules ───────────────────────────────────────────────────────────────────────
+
+
+def update_chunk_file_indices(chunk_index: int, file_index: int, chunks_size: int) -> tuple[int, int]:
+    """The chunk and file index after (chunk_index, file_index): lerobot's numbering of files."""
+    return lerobot_name("lerobot.datasets.utils", "update_chunk_file_indices")(chunk_index, file_index, chunks_size)
+
+
+def aggregate_stats(stats_list: list[dict]) -> dict:
+    """Dataset stats from per-episode (or per-part) stats, by lerobot's rule."""
+    return lerobot_name("lerobot.datasets.compute_stats", "aggregate_stats")(stats_list)
+
+
+def serialize_stats(stats: dict) -> dict:
+    """Stats as lerobot writes them to meta/stats.json."""
+    return lerobot_name("lerobot.datasets.utils", "serialize_dict")(stats)

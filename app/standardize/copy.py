@@ -1,0 +1,272 @@
+"""The ISR-standardized copy of a raw LeRobot dataset, built from the raw dataset on disk.
+
+The copy keeps a subset of the raw frames, re-timed by LeRobot to ``frame_index / fps``;
+``source_frame_index`` and the raw ``capture_time_ns`` keep the link to the original. Per-episode
+figures go to ``meta/isr.json`` beside LeRobot's own metadata.
+
+Crash safety comes from :mod:`app.datasets`: each copy is one writer session, and what is still to
+do is derived from disk (raw episodes not yet committed in the copy), not from a journal.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from app.datasets.errors import DatasetError
+from app.datasets.features import SOURCE_FRAME_INDEX_KEY, isr_features, user_features
+from app.datasets.layout import committed_episodes, read_info
+from app.datasets.reader import EpisodeData, read_episode
+from app.datasets.repair import repair_dataset
+from app.datasets.storage import atomic_write_json
+from app.datasets.writer import EpisodeDatasetWriter, SavedEpisode
+from app.standardize.errors import StandardizeOrderError
+from app.standardize.selectors import Selector, _jsonable, validated_indices
+
+logger = logging.getLogger(__name__)
+
+
+ISR_META_PATH = "meta/isr.json"
+ISR_META_VERSION = 1
+
+# ── writing the copy ────────────────────────────────────────────────────────────────────
+
+
+@dataclass(frozen=True)
+class StandardizedEpisode:
+    """One standardized copy: kept/total frames, the kept source indices and the selector's figures."""
+
+    episode_index: int
+    kept: int
+    total: int
+    indices: np.ndarray
+    info: dict
+    saved: SavedEpisode | None
+    seconds: float
+
+
+def _frame_value(array: np.ndarray, i: int, feature: dict) -> np.ndarray:
+    return np.asarray(array[i], dtype=feature["dtype"]).reshape(tuple(feature["shape"]))
+
+
+def _isr_writer(raw_info: dict, isr_dir: Path, vcodec: str, **writer_kwargs) -> EpisodeDatasetWriter:
+    # Decoding outruns encoding, so the encoder queue would fill to its maximum: keep it at one
+    # second of frames (the writer waits for room, so nothing is dropped) to bound memory.
+    writer_kwargs.setdefault("encoder_queue_maxsize", raw_info["fps"])
+    return EpisodeDatasetWriter(
+        isr_dir,
+        fps=raw_info["fps"],
+        features=isr_features(user_features(raw_info["features"])),
+        robot_type=raw_info.get("robot_type"),
+        vcodec=vcodec,
+        **writer_kwargs,
+    )
+
+
+def standardize_episode(
+    raw_dir: str | Path,
+    isr_dir: str | Path,
+    episode_index: int,
+    selector: Selector,
+    *,
+    vcodec: str = "h264",
+    progress: Callable[[int, int], None] | None = None,
+    writer_kwargs: dict | None = None,
+    copy_as: int | None = None,
+) -> StandardizedEpisode:
+    """Write the frames `selector` keeps of raw episode `episode_index` to the copy at `isr_dir`.
+
+    The copy's episode gets the same index (it must be the copy's next one) and task; every
+    feature of a kept frame comes from the same raw row, images from the same source frame.
+    `copy_as` gives the copy another index instead (e.g. 0 in a one-episode staging dataset
+    that is appended to the real copy later). `progress(frames_done, total)` is called as raw
+    frames are decoded.
+    """
+    copy_index = episode_index if copy_as is None else copy_as
+    raw_dir, isr_dir = Path(raw_dir), Path(isr_dir)
+    start = time.perf_counter()
+    episode = read_episode(raw_dir, episode_index)
+    selection = selector(episode)
+    indices = validated_indices(selection.indices, episode.length)
+    info = _jsonable(dict(selection.info))
+
+    raw_info = read_info(raw_dir)
+    writer = _isr_writer(raw_info, isr_dir, vcodec, **(writer_kwargs or {}))
+    next_index = writer.open()
+    saved = None
+    try:
+        if next_index != copy_index:
+            raise StandardizeOrderError(
+                f"{isr_dir} has {next_index} episode(s); raw episode {episode_index} can only be copied as "
+                f"episode {next_index}. Copy episodes in order (complete_pending does)."
+            )
+        saved = _copy_frames(episode, indices, writer, progress)
+    finally:
+        if writer.is_open:
+            writer.discard()
+
+    _record_isr_meta(isr_dir, raw_dir, copy_index, len(indices), episode.length, info)
+    return StandardizedEpisode(
+        episode_index, len(indices), episode.length, indices, info, saved, time.perf_counter() - start
+    )
+
+
+def _copy_frames(episode: EpisodeData, indices: np.ndarray, writer: EpisodeDatasetWriter, progress) -> SavedEpisode:
+    features = user_features(episode.features)
+    scalar_keys = [k for k, ft in features.items() if ft["dtype"] != "video"]
+    video_keys = episode.video_keys
+    streams = [episode.frames(k) for k in video_keys]
+    keep = np.zeros(episode.length, dtype=bool)
+    keep[indices] = True
+    last_kept = int(indices[-1])
+    try:
+        for i in range(last_kept + 1):  # frames after the last kept one need no decoding
+            images = [next(s) for s in streams]
+            if keep[i]:
+                frame = {k: _frame_value(episode.columns[k], i, features[k]) for k in scalar_keys}
+                frame.update(zip(video_keys, images, strict=True))
+                frame[SOURCE_FRAME_INDEX_KEY] = np.array([i], dtype=np.int64)
+                frame["task"] = episode.task
+                writer.add_frame(frame)
+            if progress is not None:
+                progress(i + 1, episode.length)
+    finally:
+        for s in streams:
+            s.close()  # closes the video files now rather than at garbage collection
+    return writer.save()
+
+
+# ── meta/isr.json ───────────────────────────────────────────────────────────────────────
+
+
+def record_isr_meta(isr_dir: str | Path, raw_dir: str | Path, episode_index: int, kept: int, total: int,
+                    info: dict) -> None:
+    """Record one copied episode's figures in the copy's meta/isr.json (atomically)."""
+    _record_isr_meta(Path(isr_dir), Path(raw_dir), episode_index, kept, total, _jsonable(dict(info)))
+
+
+def read_isr_meta(isr_dir: str | Path) -> dict:
+    path = Path(isr_dir) / ISR_META_PATH
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return {"version": ISR_META_VERSION, "source": None, "episodes": {}}
+    except ValueError as exc:  # written atomically, so this means someone edited it
+        raise DatasetError(f"{path} is not valid JSON: {exc}") from exc
+    meta.setdefault("episodes", {})
+    return meta
+
+
+def _source_ref(isr_dir: Path, raw_dir: Path) -> str:
+    try:
+        return os.path.relpath(raw_dir.resolve(), isr_dir.resolve())
+    except ValueError:  # different drives
+        return str(raw_dir.resolve())
+
+
+def _record_isr_meta(isr_dir: Path, raw_dir: Path, episode_index: int, kept: int, total: int, info: dict) -> None:
+    meta = read_isr_meta(isr_dir)
+    meta["version"] = ISR_META_VERSION
+    meta["source"] = _source_ref(isr_dir, raw_dir)
+    entry = {"kept": kept, "total": total, "kept_ratio": kept / total if total else 0.0}
+    entry.update({k: v for k, v in info.items() if k not in entry})
+    meta["episodes"][str(episode_index)] = entry
+    meta["episodes"] = dict(sorted(meta["episodes"].items(), key=lambda kv: int(kv[0])))
+    atomic_write_json(isr_dir / ISR_META_PATH, meta)
+
+
+# ── catching up after a crash ───────────────────────────────────────────────────────────
+
+
+def pending_episodes(raw_dir: str | Path, isr_dir: str | Path) -> list[int]:
+    """Raw episodes that have no standardized copy yet, in the order they must be written."""
+    raw = len(committed_episodes(Path(raw_dir))) if Path(raw_dir).exists() else 0
+    done = len(committed_episodes(Path(isr_dir))) if Path(isr_dir).exists() else 0
+    if done > raw:
+        logger.warning("%s has %d episodes but its source %s only %d", isr_dir, done, raw_dir, raw)
+    return list(range(done, raw))
+
+
+def _isr_source_indices(isr_dir: Path, episode_index: int) -> np.ndarray:
+    episode = read_episode(isr_dir, episode_index)
+    return np.asarray(episode.columns[SOURCE_FRAME_INDEX_KEY]).reshape(-1).astype(np.int64)
+
+
+def _fix_isr_meta(raw_dir: Path, isr_dir: Path, selector: Selector) -> list[int]:
+    """Make meta/isr.json describe exactly the copy's finished episodes; returns those recomputed.
+
+    Entries go missing when a crash falls between saving a copy and recording its figures;
+    entries become stale when repair rolled a copy back.
+    """
+    if not (isr_dir / "meta" / "info.json").exists():
+        return []
+    done = len(committed_episodes(isr_dir))
+    meta = read_isr_meta(isr_dir)
+    stale = [k for k in meta["episodes"] if int(k) >= done]
+    if stale:
+        for k in stale:
+            del meta["episodes"][k]
+        atomic_write_json(isr_dir / ISR_META_PATH, meta)
+    recomputed = []
+    for episode_index in range(done):
+        if str(episode_index) in meta["episodes"]:
+            continue
+        stored = _isr_source_indices(isr_dir, episode_index)
+        raw_episode = read_episode(raw_dir, episode_index)
+        selection = selector(raw_episode)
+        info = _jsonable(dict(selection.info))
+        if not np.array_equal(np.asarray(selection.indices, dtype=np.int64), stored):
+            info = {"note": "the selector now keeps other frames than the stored copy; kept/total are from disk"}
+        info["recomputed"] = True
+        _record_isr_meta(isr_dir, raw_dir, episode_index, len(stored), raw_episode.length, info)
+        recomputed.append(episode_index)
+    return recomputed
+
+
+def prepare_copy(raw_dir: str | Path, isr_dir: str | Path, selector: Selector) -> None:
+    """Repair the copy (what a crash left) and make meta/isr.json match its finished episodes:
+    the first half of :func:`complete_pending`, for callers that write the episodes themselves."""
+    raw_dir, isr_dir = Path(raw_dir), Path(isr_dir)
+    if isr_dir.exists():
+        repair_dataset(isr_dir)
+    _fix_isr_meta(raw_dir, isr_dir, selector)
+
+
+def complete_pending(
+    raw_dir: str | Path,
+    isr_dir: str | Path,
+    selector: Selector,
+    *,
+    vcodec: str = "h264",
+    progress: Callable[[int, int], None] | None = None,
+    writer_kwargs: dict | None = None,
+    on_start: Callable[[int], None] | None = None,
+    on_episode: Callable[[StandardizedEpisode], None] | None = None,
+) -> list[StandardizedEpisode]:
+    """Repair the copy, fix meta/isr.json, then standardize every pending raw episode in order.
+
+    `on_start(episode_index)` and `on_episode(result)` report each copy as it begins and ends, for
+    progress displays; the list of results is returned at the end.
+    """
+    raw_dir, isr_dir = Path(raw_dir), Path(isr_dir)
+    if isr_dir.exists():
+        repair_dataset(isr_dir)
+    _fix_isr_meta(raw_dir, isr_dir, selector)
+    results = []
+    for k in pending_episodes(raw_dir, isr_dir):
+        if on_start is not None:
+            on_start(k)
+        result = standardize_episode(
+            raw_dir, isr_dir, k, selector, vcodec=vcodec, progress=progress, writer_kwargs=writer_kwargs
+        )
+        results.append(result)
+        if on_episode is not None:
+            on_episode(result)
+    return results

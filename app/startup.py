@@ -1,0 +1,46 @@
+"""Start-up of every process of the product: the CLI's commands, the recording daemon, the copy
+worker, offline pool workers, benchmarks and the test suite.
+
+Datasets live on local disk: never reach for the Hugging Face Hub, no per-save progress bars.
+Third-party chatter (FFmpeg's per-stream statistics, torchcodec's fallback traceback, numba,
+HF datasets) is not the operator's concern. Logs read ``time LEVEL logger: message``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+NOISY_LOGGERS = ("numba", "datasets", "urllib3", "huggingface_hub", "PIL", "fsspec", "libav", "lerobot.configs.video")
+ENVIRONMENT = {
+    "HF_HUB_OFFLINE": "1",
+    "HF_DATASETS_DISABLE_PROGRESS_BARS": "1",
+    "SVT_LOG": "1",  # SVT-AV1 prints its banner per encode; errors only
+}
+
+
+def configure_process(log_level: int | None = logging.INFO) -> None:
+    """Environment and quiet libraries; with ``log_level``, the root logger at that level (None
+    leaves logging to the caller, e.g. a test runner)."""
+    for key, value in ENVIRONMENT.items():
+        os.environ.setdefault(key, value)
+    if log_level is not None:
+        logging.basicConfig(level=log_level, format=LOG_FORMAT)
+    for name in NOISY_LOGGERS:
+        logging.getLogger(name).setLevel(logging.WARNING)
+    quiet_ffmpeg()
+    from app.datasets.lerobot_api import quiet_torchcodec_warning
+
+    quiet_torchcodec_warning()
+
+
+def quiet_ffmpeg() -> None:
+    """libx264 prints per-stream statistics at INFO through FFmpeg's own logger on every close."""
+    try:
+        import av
+
+        av.logging.set_level(av.logging.ERROR)
+        av.logging.set_libav_level(av.logging.ERROR)
+    except ImportError:
+        pass
