@@ -32,7 +32,7 @@ def _follower(estopped=False):
                             feedback_age_s=0.003)
     stats = SimpleNamespace(malformed_frames=0, error_frames=0, send_errors=0, bus_receive_errors=0,
                             clamped_commands=0, refused_commands=0, last_send_error=None)
-    return SimpleNamespace(state=lambda: state, stats=lambda: stats, firmware="S-V1.8-8", connected=True)
+    return SimpleNamespace(state=lambda: state, stats=lambda: stats, firmware="S-V1.8-8", is_connected=True)
 
 
 def _camera(status="streaming", error=None):

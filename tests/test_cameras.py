@@ -337,4 +337,7 @@ def test_realsense_without_pyrealsense2_says_how_to_install_it(monkeypatch):
 
 def test_other_backends_do_not_need_pyrealsense2(monkeypatch, stamped_video):
     monkeypatch.setitem(sys.modules, "pyrealsense2", None)
-    make_source(CameraConfig(name="f", backend="opencv", device=str(stamped_video)))
+    source = make_source(CameraConfig(name="f", backend="opencv", device=str(stamped_video)))
+    assert isinstance(source, OpenCVSource)
+    assert source.open() > 0 and source.read() is not None
+    source.close()

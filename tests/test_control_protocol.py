@@ -119,7 +119,7 @@ def test_a_subscriber_that_never_reads_is_dropped_and_others_keep_their_stream(t
             # The attached client was never dropped and still receives fresh snapshots.
             before = client.snapshot
             assert client.wait_until(lambda c: c.snapshot is not before, 5)
-            assert client.connections == 1 and client.connected
+            assert client.connections == 1 and client.is_connected
         finally:
             client.close()
             stuck.close()
@@ -163,7 +163,7 @@ def test_events_arrive_once_in_order_and_a_reconnect_gets_only_what_it_missed(tm
     daemon = FakeDaemon(path).__enter__()
     client = DaemonClient(path).start()
     try:
-        assert client.wait_until(lambda c: c.connected and c.snapshot is not None, 10)
+        assert client.wait_until(lambda c: c.is_connected and c.snapshot is not None, 10)
         for i in range(5):
             daemon.backend.events.append("message", f"m{i}")
         assert client.wait_until(lambda c: c._last_seq == daemon.backend.events.last_seq, 5)

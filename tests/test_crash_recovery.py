@@ -72,7 +72,7 @@ def small_tmpfs(tmp_path):
 
 
 def test_full_disk_gives_a_clear_error_and_keeps_saved_episodes(small_tmpfs):
-    from app.recording.session import Session, State
+    from app.recording.session import Session, SessionState
 
     config = sim_config(small_tmpfs)
     session = Session(config)
@@ -82,7 +82,7 @@ def test_full_disk_gives_a_clear_error_and_keeps_saved_episodes(small_tmpfs):
         session.open()
         session.start_loop()
         session.command("engage")
-        wait_until(lambda: session.state == State.TELEOP, 20, what="engaged")
+        wait_until(lambda: session.state == SessionState.TELEOP, 20, what="engaged")
         for _ in range(30):
             session.command("start")
             wait_until(lambda: session.episodes and session.episodes[-1].state == "recording", 10,
@@ -99,7 +99,7 @@ def test_full_disk_gives_a_clear_error_and_keeps_saved_episodes(small_tmpfs):
                 break
             saved_before_failure += 1
         # The application keeps running after the failed save.
-        wait_until(lambda: session.state == State.TELEOP, 10, what="back to teleop")
+        wait_until(lambda: session.state == SessionState.TELEOP, 10, what="back to teleop")
     finally:
         session.close(wait_for_copies=True)
     assert failure is not None, "the disk never filled up"

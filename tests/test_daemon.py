@@ -152,7 +152,7 @@ def test_estop_over_the_socket_is_sent_before_the_reply(tmp_path):
         from app.frontends.client import DaemonClient
 
         client = DaemonClient(config.daemon.socket_path).start()
-        assert client.wait_until(lambda c: c.connected and c.snapshot is not None, 10)
+        assert client.wait_until(lambda c: c.is_connected and c.snapshot is not None, 10)
         client.pop_events()
         reply = client.request("estop")
         assert reply["ok"] and reply["accepted"] == "estop"

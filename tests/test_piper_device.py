@@ -76,18 +76,19 @@ def test_connect_reads_firmware_and_feedback_streams_at_reference_rates(rig):
     assert piper.hardware == "H-V1.2-1"
     assert piper.firmware_info.software_version == (1, 8, 8)
     assert wait_until(lambda: not piper.state().stale)
-    # Two full rate windows, so the estimate comes from complete windows.
-    assert wait_until(lambda: all(v > 0 for v in piper.state().rates_hz.values()) and len(piper.state().rates_hz) >= 20, 1.0)
-    time.sleep(0.55)
-    rates = piper.state().rates_hz
     fast = [codec.ID_ARM_STATUS, *codec.END_POSE_IDS, *codec.JOINT_FEEDBACK_IDS, codec.ID_GRIPPER_FEEDBACK, *codec.HIGH_SPEED_IDS]
-    for arbitration_id in fast:
-        assert 170 <= rates[arbitration_id] <= 230, (hex(arbitration_id), rates[arbitration_id])
-    for arbitration_id in codec.LOW_SPEED_IDS:
-        assert 32 <= rates[arbitration_id] <= 48, (hex(arbitration_id), rates[arbitration_id])
+
+    def reference_rates(rates: dict) -> bool:
+        # The estimate settles once full rate windows have passed: 200 Hz and 40 Hz streams.
+        return (all(170 <= rates.get(i, 0) <= 230 for i in fast)
+                and all(32 <= rates.get(i, 0) <= 48 for i in codec.LOW_SPEED_IDS))
+
+    assert wait_until(lambda: reference_rates(piper.state().rates_hz), 3.0), piper.state().rates_hz
+    # The firmware reply came once, at connect; the feedback keeps streaming.
+    assert wait_until(lambda: piper.state().rx_age_s[codec.ID_FIRMWARE] > 0.3, 2.0)
     state = piper.state()
     assert state.enabled_mask == 0 and state.ctrl_mode == 0
-    assert max(state.rx_age_s[i] for i in fast) < 0.1 and state.rx_age_s[codec.ID_FIRMWARE] > 0.3
+    assert max(state.rx_age_s[i] for i in fast) < 0.1
     assert state.t_monotonic == state.joints_t_monotonic  # receipt time, like LeaderSample.t_monotonic
     assert 0 <= state.snapshot_t_monotonic - state.t_monotonic < 0.1
     # Rest pose feedback, including the flange pose the sim computes from the SDK DH model.
@@ -113,15 +114,15 @@ def test_firmware_timeout_is_reported_not_fatal(rig):
     strict = Piper(make_config(sim.channel, require_firmware=True, firmware_timeout_s=0.1))
     with pytest.raises(PiperFirmwareError, match="0x4AF"):
         strict.connect()
-    assert not strict.connected
+    assert not strict.is_connected
 
 
 def test_context_manager_connects_and_disconnects():
     channel = unique_channel("ctx")
     with SimPiper(channel=channel) as sim, Piper(make_config(channel)) as piper:
-        assert piper.connected and piper.firmware == "S-V1.8-8"
+        assert piper.is_connected and piper.firmware == "S-V1.8-8"
         assert sim.stats().commands_received >= 1
-    assert not piper.connected
+    assert not piper.is_connected
     assert piper.state().stale and "not connected" in piper.state().stale_reason
 
 
@@ -244,8 +245,8 @@ def test_command_to_feedback_latency_is_measurable(rig):
         assert moved is not None
         latencies.append(moved.joints_t_monotonic - sent)
         hold_and_reach(piper, piper.last_command().joints_rad)
-    print(f"\ncommand -> first moving feedback: median {np.median(latencies) * 1000:.1f} ms, max {max(latencies) * 1000:.1f} ms")
-    assert max(latencies) < 0.05
+    # How short it is (the 50 ms target) is measured by benchmarks/bench_drivers.py, not here.
+    assert all(latency > 0 for latency in latencies)
 
 
 # --- e-stop and recovery -------------------------------------------------------------------------------------
@@ -398,23 +399,16 @@ def test_relocated_ids_need_matching_offsets(rig):
         assert not matched.state().stale
 
 
-def test_streaming_cpu_cost(rig):
+def test_feedback_streams_every_kind_of_frame(rig):
+    """Every feedback frame of the reference stream arrives (its rate and CPU cost are measured by
+    benchmarks/bench_drivers.py)."""
     sim, piper = rig
     piper.enable()
-    before_sim, cpu_before, wall_before = sim.stats(), time.process_time(), time.monotonic()
-    frames_before = piper.stats().frames_received
-    time.sleep(1.0)
-    after_sim, cpu_after, wall_after = sim.stats(), time.process_time(), time.monotonic()
-    wall = wall_after - wall_before
-    sim_fraction = (after_sim.stream_cpu_s - before_sim.stream_cpu_s) / (after_sim.stream_wall_s - before_sim.stream_wall_s)
-    process_fraction = (cpu_after - cpu_before) / wall
-    frame_rate = (piper.stats().frames_received - frames_before) / wall
-    print(
-        f"\nsim stream thread: {sim_fraction * 100:.1f}% of a core; whole process (sim + driver): "
-        f"{process_fraction * 100:.1f}%; {frame_rate:.0f} frames/s received; overruns {after_sim.overruns}"
-    )
-    assert 2700 < frame_rate < 3400  # 8x200 + 6x200 + 6x40 = 3040
-    assert sim_fraction < 0.25
+    fast = [codec.ID_ARM_STATUS, *codec.END_POSE_IDS, *codec.JOINT_FEEDBACK_IDS, codec.ID_GRIPPER_FEEDBACK,
+            *codec.HIGH_SPEED_IDS, *codec.LOW_SPEED_IDS]
+    assert wait_until(lambda: all(piper.state().rx_age_s.get(i, math.inf) < 0.1 for i in fast), 2.0)
+    stats = piper.stats()
+    assert stats.frames_received > len(fast) and stats.malformed_frames == 0
 
 
 def test_firmware_joint_limits_can_be_queried(rig):

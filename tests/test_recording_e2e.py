@@ -11,18 +11,18 @@ import pytest
 from recording_helpers import data_frame, load_lerobot, record_frames, sim_config, video_stamps, wait_until
 
 from app.datasets.errors import DatasetMismatchError
-from app.recording.session import Session, State
+from app.recording.session import Session, SessionState
 
 
 def _run(session: Session):
     session.open()
     session.start_loop()
     session.command("engage")
-    wait_until(lambda: session.state == State.TELEOP, 20, what="engaged")
+    wait_until(lambda: session.state == SessionState.TELEOP, 20, what="engaged")
 
 
 def _saved(session: Session, n: int):
-    wait_until(lambda: session.saved_count >= n and session.state == State.TELEOP, 30,
+    wait_until(lambda: session.saved_count >= n and session.state == SessionState.TELEOP, 30,
                what=f"{n} saved episodes")
 
 
@@ -39,7 +39,7 @@ def test_record_save_discard_rerecord_resume(tmp_path):
         session.command("start")
         record_frames(session, 20)
         session.command("discard")  # ← discard and re-record
-        wait_until(lambda: session.state == State.TELEOP and session.episodes[-1].state == "discarded", 10,
+        wait_until(lambda: session.state == SessionState.TELEOP and session.episodes[-1].state == "discarded", 10,
                    what="discard")
         session.command("start")
         record_frames(session, 30)

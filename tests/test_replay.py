@@ -11,7 +11,7 @@ from recording_helpers import sim_config, wait_until
 
 from app.recording.replay import ReplayError, load_plan, play, run_replay
 from app.recording.rig import Rig
-from app.recording.session import Session, State
+from app.recording.session import Session, SessionState
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +23,7 @@ def recorded(tmp_path_factory):
         session.open()
         session.start_loop()
         session.command("engage")
-        wait_until(lambda: session.state == State.TELEOP, 30, what="engaged")
+        wait_until(lambda: session.state == SessionState.TELEOP, 30, what="engaged")
         wait_until(lambda: session.saved_count >= 1, 90, what="an operator-driven episode")
     finally:
         session.close(save_in_progress=False, wait_for_copies=True)

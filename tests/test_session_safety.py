@@ -11,7 +11,7 @@ import pytest
 
 from app.config import load_config
 from app.recording.mapping import JointMapping
-from app.recording.session import Session, State
+from app.recording.session import Session, SessionState
 from drivers.alicia_d import LeaderSample
 from drivers.cameras import CameraFrame
 from drivers.piper import FollowerState
@@ -91,7 +91,7 @@ class FakeRig:
     follower: FakeFollower
     cameras: dict
     mapping: JointMapping = MAPPING
-    connected: bool = True
+    is_connected: bool = True
     config: object = CONFIG
     sim: object = None
 
@@ -168,7 +168,7 @@ def assert_no_jump(commands, start):
 def test_idle_holds_the_follower(session, rig):
     clock = Clock(rig)
     clock.tick(session, 10, leader_pose=POSE)
-    assert session.state == State.IDLE
+    assert session.state == SessionState.IDLE
     assert all(np.allclose(c, REST) for c in rig.follower.commands)
 
 
@@ -178,7 +178,7 @@ def test_engage_ramps_smoothly_to_the_leader(session, rig):
     session.command("engage")
     ramp_ticks = int(CONFIG.safety.engage_ramp_s / PERIOD)
     clock.tick(session, ramp_ticks + 30, leader_pose=POSE)
-    assert session.state == State.TELEOP
+    assert session.state == SessionState.TELEOP
     commands = rig.follower.commands
     assert_no_jump(commands, REST)
     assert np.allclose(commands[-1], POSE, atol=1e-9)
@@ -192,7 +192,7 @@ def test_step_limit_when_the_leader_jumps(session, rig):
     clock.tick(session, 1, leader_pose=REST)
     session.command("engage")
     clock.tick(session, int(CONFIG.safety.engage_ramp_s / PERIOD) + 5, leader_pose=REST)
-    assert session.state == State.TELEOP
+    assert session.state == SessionState.TELEOP
     start = rig.follower.commands[-1]
     n = len(rig.follower.commands)
     clock.tick(session, 40, leader_pose=POSE)  # the leader "teleports"
@@ -253,27 +253,27 @@ def test_estop_from_every_state(session, rig, state_name):
         clock.tick(session, 3, leader_pose=POSE)
     if state_name in ("teleop", "recording"):
         clock.tick(session, int(CONFIG.safety.engage_ramp_s / PERIOD) + 40, leader_pose=POSE)
-        assert session.state == State.TELEOP
+        assert session.state == SessionState.TELEOP
     if state_name == "recording":
         session.command("start")
         clock.tick(session, 5, leader_pose=POSE)
-        assert session.state == State.RECORDING
+        assert session.state == SessionState.RECORDING
     assert session.state.value == state_name
     session.command("estop")
     assert rig.follower.estops == 1  # sent at once, not at the next tick
     n = len(rig.follower.commands)
     clock.tick(session, 30, leader_pose=POSE)
-    assert session.state == State.ESTOP
+    assert session.state == SessionState.ESTOP
     assert len(rig.follower.commands) == n  # no motion command after the stop
     if state_name == "recording":
         assert session.recorder.ended == [(False, "emergency stop")]
         assert session.episodes[-1].state == "aborted"
     session.command("start")
     clock.tick(session, 3, leader_pose=POSE)
-    assert session.state == State.ESTOP  # ignored until reset
+    assert session.state == SessionState.ESTOP  # ignored until reset
     session.command("reset")
     clock.tick(session, 1, leader_pose=POSE)
-    assert session.state == State.IDLE and rig.follower.recovered == 1
+    assert session.state == SessionState.IDLE and rig.follower.recovered == 1
 
 
 def test_recording_writes_one_frame_per_tick(session, rig):
@@ -281,7 +281,7 @@ def test_recording_writes_one_frame_per_tick(session, rig):
     clock.tick(session, 1, leader_pose=POSE)
     session.command("start")  # from idle: engages first, then records
     clock.tick(session, int(CONFIG.safety.engage_ramp_s / PERIOD) + 60, leader_pose=POSE)
-    assert session.state == State.RECORDING
+    assert session.state == SessionState.RECORDING
     frames = session.recorder.frames
     assert len(frames) > 0
     n = len(frames)
@@ -297,7 +297,7 @@ def test_recording_writes_one_frame_per_tick(session, rig):
     rig.leader.presses = 1  # the right button saves
     clock.tick(session, 1, leader_pose=POSE)
     assert session.recorder.ended == [(True, "")]
-    assert session.state == State.SAVING
+    assert session.state == SessionState.SAVING
 
 
 def test_stale_camera_aborts_the_episode(session, rig):
@@ -305,22 +305,22 @@ def test_stale_camera_aborts_the_episode(session, rig):
     clock.tick(session, 1, leader_pose=POSE)
     session.command("start")
     clock.tick(session, int(CONFIG.safety.engage_ramp_s / PERIOD) + 60, leader_pose=POSE)
-    assert session.state == State.RECORDING
+    assert session.state == SessionState.RECORDING
     rig.cameras["wrist"].t = clock.t - 5.0
     clock.t += PERIOD
     rig.leader.set(POSE, clock.t)
     session.tick(clock.t)
-    assert session.state == State.TELEOP  # the application keeps running
+    assert session.state == SessionState.TELEOP  # the application keeps running
     assert session.episodes[-1].state == "aborted"
     assert "camera 'wrist' is stale" in session.messages[-1]
     assert session.recorder.ended[-1][0] is False
     # The operator's next button press is the "stop" they planned: it acknowledges the abort.
     rig.leader.presses = 1
     clock.tick(session, 1, leader_pose=POSE)
-    assert session.state == State.TELEOP and "abort acknowledged" in session.messages[-1]
+    assert session.state == SessionState.TELEOP and "abort acknowledged" in session.messages[-1]
     rig.leader.presses = 1
     clock.tick(session, 1, leader_pose=POSE)
-    assert session.state == State.RECORDING
+    assert session.state == SessionState.RECORDING
 
 
 def test_stale_follower_aborts_the_episode(session, rig):
@@ -330,7 +330,7 @@ def test_stale_follower_aborts_the_episode(session, rig):
     clock.tick(session, int(CONFIG.safety.engage_ramp_s / PERIOD) + 60, leader_pose=POSE)
     rig.follower.stale = True
     clock.tick(session, 1, leader_pose=POSE)
-    assert session.state == State.TELEOP
+    assert session.state == SessionState.TELEOP
     assert "follower feedback lost" in session.messages[-1]
 
 
@@ -339,7 +339,7 @@ def test_a_frame_due_within_jitter_is_waited_for_not_repeated(session, rig):
     clock.tick(session, 1, leader_pose=POSE)
     session.command("start")
     clock.tick(session, int(CONFIG.safety.engage_ramp_s / PERIOD) + 60, leader_pose=POSE)
-    assert session.state == State.RECORDING
+    assert session.state == SessionState.RECORDING
     late = rig.cameras["front"]
     waited = []
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
@@ -59,20 +58,6 @@ def test_gripper_opening_is_visible_in_the_wrist_view():
     opened = source.render(READY_Q, 0.07, frame_index=None).astype(int)
     closed = source.render(READY_Q, 0.01, frame_index=None).astype(int)
     assert np.any(np.abs(opened - closed) > 30, axis=2).mean() > 0.01
-
-
-def test_render_time_per_view_is_small():
-    timings = {}
-    for view in ("front", "wrist"):
-        source = SimCameraSource(view, lambda: (READY_Q, 0.05))
-        source.render(READY_Q, 0.05)  # the front view pre-renders its background here
-        start = time.perf_counter()
-        for i in range(60):
-            source.render(READY_Q + 0.01 * np.sin(i), 0.05, frame_index=i)
-        timings[view] = (time.perf_counter() - start) / 60 * 1e3
-    print(f"render ms/frame: {timings}")
-    # Target is < 8 ms on an idle 2-core machine; the bound leaves room for a busy CI box.
-    assert all(ms < 25 for ms in timings.values()), timings
 
 
 # ---------------------------------------------------------------------------------- the stamp

@@ -163,15 +163,6 @@ def test_complete_pending_fills_the_copy_and_recomputes_missing_figures(raw, tmp
     assert complete_pending(raw, isr, selector) == []
 
 
-def _resample_available() -> bool:
-    try:
-        import isr
-    except ImportError:
-        return False
-    return callable(getattr(isr, "resample", None))
-
-
-@pytest.mark.skipif(not _resample_available(), reason="isr.resample is not importable yet")
 def test_default_isr_selector_on_a_recorded_episode(raw, tmp_path):
     import isr as isr_lib
 
@@ -207,7 +198,6 @@ def test_default_isr_selector_on_a_recorded_episode(raw, tmp_path):
     assert entry["kept_ratio"] == pytest.approx(len(indices) / 30)
 
 
-@pytest.mark.skipif(not _resample_available(), reason="isr.resample is not importable yet")
 def test_default_isr_selector_falls_back_to_the_frame_grid_when_clock_steps(raw):
     episode = read_episode(raw, 1)
     episode.columns["capture_time_ns"][5, 0] = episode.columns["capture_time_ns"][4, 0]  # wall clock stepped

@@ -8,6 +8,7 @@ drops it reconnects on its own, asking for the events it missed; a daemon that r
 
 from __future__ import annotations
 
+import enum
 import itertools
 import json
 import logging
@@ -27,18 +28,24 @@ RECONNECT_MIN_S = 0.1
 RECONNECT_MAX_S = 1.0
 
 
+class ConnectionStatus(enum.StrEnum):
+    CONNECTING = "connecting"  # no connection made yet
+    CONNECTED = "connected"
+    DISCONNECTED = "disconnected"  # it was connected; reconnecting
+
+
 class NotConnectedError(RuntimeError):
     """No connection to the daemon right now: the command was not sent."""
 
 
 class DaemonClient:
-    """Attached to the daemon at ``path``; ``status`` is connecting | connected | disconnected."""
+    """Attached to the daemon at ``path``; ``status`` says whether it is (:class:`ConnectionStatus`)."""
 
     def __init__(self, path: Path, *, rate_hz: float = 15.0, on_change=None):
         self.path = Path(path)
         self.rate_hz = rate_hz
         self.on_change = on_change  # called from the client's thread after each snapshot or event
-        self.status = "connecting"
+        self.status = ConnectionStatus.CONNECTING
         self.last_error = ""
         self.hello: dict | None = None
         self.snapshot: Snapshot | None = None
@@ -69,14 +76,14 @@ class DaemonClient:
         self._thread.join(2.0)
 
     @property
-    def connected(self) -> bool:
-        return self.status == "connected"
+    def is_connected(self) -> bool:
+        return self.status == ConnectionStatus.CONNECTED
 
     # ------------------------------------------------------------------ using it
     def send(self, cmd: str, **args) -> Future:
         """Sends a request now, from the caller's thread; the future resolves with the reply."""
         sock = self._sock
-        if sock is None or self.status != "connected":
+        if sock is None or self.status != ConnectionStatus.CONNECTED:
             raise NotConnectedError(f"not connected to the daemon at {self.path} ({self.last_error or self.status})")
         request_id = next(self._ids)
         future: Future = Future()
@@ -123,7 +130,7 @@ class DaemonClient:
                 self.last_error = (f"no daemon at {self.path}" if isinstance(exc, (FileNotFoundError,
                                                                                      ConnectionRefusedError))
                                    else f"cannot connect to {self.path}: {exc.strerror or exc}")
-                self._set_status("connecting" if self.connections == 0 else "disconnected")
+                self._set_status(ConnectionStatus.CONNECTING if self.connections == 0 else ConnectionStatus.DISCONNECTED)
                 self._stop.wait(delay)
                 delay = min(RECONNECT_MAX_S, delay * 2)
                 continue
@@ -141,7 +148,7 @@ class DaemonClient:
                 self._pending.clear()
             if not self._stop.is_set():
                 self.last_error = self.last_error or "the daemon closed the connection"
-                self._set_status("disconnected")
+                self._set_status(ConnectionStatus.DISCONNECTED)
                 self._stop.wait(RECONNECT_MIN_S)
 
     def _serve(self, sock: socket.socket) -> None:
@@ -159,7 +166,7 @@ class DaemonClient:
         self._sock = sock
         self.connections += 1
         self.last_error = ""
-        self._set_status("connected")
+        self._set_status(ConnectionStatus.CONNECTED)
         for line in reader:
             if self._stop.is_set():
                 return
@@ -182,7 +189,7 @@ class DaemonClient:
                 self.on_change()
         self.last_error = "the daemon closed the connection"
 
-    def _set_status(self, status: str) -> None:
+    def _set_status(self, status: ConnectionStatus) -> None:
         if status != self.status:
             self.status = status
             if self.on_change is not None:

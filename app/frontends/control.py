@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Protocol
 
 from app.recording.commands import COMMANDS, CommandError, CommandSpec, parse_request
-from app.recording.snapshot import EventLog, Snapshot
+from app.recording.snapshot import EventKind, EventLog, Snapshot
 
 log = logging.getLogger(__name__)
 
@@ -423,7 +423,7 @@ class ControlServer:
     def _send_events(self, client: _Client) -> None:
         events, missed = self.backend.events.since(client.last_seq)
         if missed:
-            self._queue(client, encode({"type": "event", "seq": client.last_seq + missed, "kind": "gap",
+            self._queue(client, encode({"type": "event", "seq": client.last_seq + missed, "kind": EventKind.GAP,
                                         "text": f"{missed} older event(s) no longer kept", "data": {}}))
         for event in events:
             if client.number not in self._clients:

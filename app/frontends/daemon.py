@@ -25,8 +25,8 @@ from app.frontends.control import ControlServer
 from app.recording.commands import COMMANDS, PROTOCOL_VERSION, CommandSpec
 from app.recording.health import rig_rows
 from app.recording.scheduling import SchedulingReport, schedule_threads
-from app.recording.session import Session, State
-from app.recording.snapshot import Snapshot
+from app.recording.session import Session
+from app.recording.snapshot import EventKind, Health, SessionState, Snapshot
 
 log = logging.getLogger(__name__)
 
@@ -61,7 +61,8 @@ class Daemon:
     def snapshot(self) -> Snapshot:
         snapshot = self.session.snapshot()
         if self.failure is not None:
-            return dataclasses.replace(snapshot, state="failed", messages=snapshot.messages[-11:] + (self.failure,))
+            return dataclasses.replace(snapshot, state=SessionState.FAILED,
+                                       messages=snapshot.messages[-11:] + (self.failure,))
         return snapshot
 
     def execute(self, spec: CommandSpec, args: dict) -> dict:
@@ -91,7 +92,7 @@ class Daemon:
             except ValueError as exc:
                 return {"ok": False, "error": str(exc)}
             return {"ok": True, "accepted": name, "task": self.session.config.task}
-        if self.session.state in (State.STARTING, State.DISCONNECTED):
+        if self.session.state in (SessionState.STARTING, SessionState.DISCONNECTED):
             return {"ok": False, "error": f"the rig is not connected yet (state {self.session.state.value})"}
         if name == "reconnect_cameras":
             return self._reconnect_cameras()
@@ -102,7 +103,7 @@ class Daemon:
 
     def hello(self) -> dict:
         cfg = self.config
-        rig = self.session.rig.describe() if self.session.rig.connected else None
+        rig = self.session.rig.describe() if self.session.rig.is_connected else None
         return {
             "ok": True,
             "protocol": PROTOCOL_VERSION,
@@ -173,13 +174,13 @@ class Daemon:
             try:
                 rows = rig_rows(self.session.rig, self.config)
                 self.session.set_devices(rows)
-                faults = {(r.name, r.status) for r in rows if r.health == "fault"}
+                faults = {(r.name, r.status) for r in rows if r.health == Health.FAULT}
                 for name, status in sorted(faults - self._alerted):
                     row = next(r for r in rows if r.name == name)
-                    self.events.append("alert", f"{name} {status}" + (f": {row.problem}" if row.problem else ""),
+                    self.events.append(EventKind.ALERT, f"{name} {status}" + (f": {row.problem}" if row.problem else ""),
                                        {"device": name, "status": status, "active": True})
                 for name, status in sorted(self._alerted - faults):
-                    self.events.append("alert", f"{name} recovered", {"device": name, "status": status,
+                    self.events.append(EventKind.ALERT, f"{name} recovered", {"device": name, "status": status,
                                                                       "active": False})
                 self._alerted = faults
                 self._schedule_io_threads()
@@ -207,7 +208,7 @@ class Daemon:
                 self.session.open()
             except Exception as exc:  # noqa: BLE001 - said to the clients, then raised for the CLI
                 self.failure = f"{type(exc).__name__}: {exc}"
-                self.events.append("failed", f"start-up failed: {self.failure}", {"reason": self.failure})
+                self.events.append(EventKind.FAILED, f"start-up failed: {self.failure}", {"reason": self.failure})
                 self.server.wake()
                 raise
             opened = True

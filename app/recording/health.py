@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 
-from app.recording.snapshot import DeviceRow
+from app.recording.snapshot import DeviceRow, Health
 
 JOINT_FEEDBACK_ID = 0x2A5  # the follower's first joint-feedback frame: its rate is the feedback rate
 
@@ -28,7 +28,7 @@ def _nonzero(counters: dict[str, int]) -> str:
 
 def leader_row(leader) -> DeviceRow:
     if leader is None:
-        return DeviceRow("leader", "fault", "not connected", "", "", "", "")
+        return DeviceRow("leader", Health.FAULT, "not connected", "", "", "", "")
     stats = leader.stats()
     try:
         info = leader.info
@@ -36,11 +36,11 @@ def leader_row(leader) -> DeviceRow:
     except Exception:  # noqa: BLE001 - no version read yet
         identity = "—"
     if not stats.connected:
-        health, status = "fault", "disconnected"
+        health, status = Health.FAULT, "disconnected"
     elif stats.stale:
-        health, status = "fault", "stale"
+        health, status = Health.FAULT, "stale"
     else:
-        health, status = "ok", "connected"
+        health, status = Health.OK, "connected"
     errors = _nonzero({"timeouts": stats.timeouts, "resyncs": stats.resyncs,
                        "rejected": stats.rejected_implausible, "port errors": stats.port_errors,
                        "reconnects": stats.reconnects})
@@ -50,17 +50,17 @@ def leader_row(leader) -> DeviceRow:
 
 def follower_row(follower, channel: str) -> DeviceRow:
     if follower is None:
-        return DeviceRow("follower", "fault", "not connected", "", "", "", "")
+        return DeviceRow("follower", Health.FAULT, "not connected", "", "", "", "")
     state = follower.state()
     stats = follower.stats()
-    if not getattr(follower, "connected", True):
-        health, status = "fault", "disconnected"
+    if not follower.is_connected:
+        health, status = Health.FAULT, "disconnected"
     elif state.stale:
-        health, status = "fault", "no feedback"
+        health, status = Health.FAULT, "no feedback"
     elif state.estopped:
-        health, status = "warn", "e-stopped"
+        health, status = Health.WARN, "e-stopped"
     else:
-        health, status = "ok", "connected"
+        health, status = Health.OK, "connected"
     errors = _nonzero({"malformed": stats.malformed_frames, "error frames": stats.error_frames,
                        "send errors": stats.send_errors, "receive errors": stats.bus_receive_errors,
                        "clamped": stats.clamped_commands, "refused": stats.refused_commands})
@@ -71,9 +71,9 @@ def follower_row(follower, channel: str) -> DeviceRow:
 
 def camera_row(name: str, camera, settings) -> DeviceRow:
     if camera is None:
-        return DeviceRow(f"camera {name}", "fault", "not connected", "", "", "", "")
+        return DeviceRow(f"camera {name}", Health.FAULT, "not connected", "", "", "", "")
     stats = camera.stats()
-    health = {"streaming": "ok", "starting": "warn"}.get(stats.status, "fault")
+    health = {"streaming": Health.OK, "starting": Health.WARN}.get(stats.status, Health.FAULT)
     errors = _nonzero({"dropped": stats.dropped})
     identity = "—"
     if settings is not None:
@@ -96,7 +96,7 @@ def rig_alerts(rows: tuple[DeviceRow, ...], state: str) -> tuple[str, ...]:
     if state == "estop":
         out.append("EMERGENCY STOP: the follower is stopped. Press r to reset, then e to engage.")
     for row in rows:
-        if row.health != "fault" or row.status == "not connected":
+        if row.health != Health.FAULT or row.status == "not connected":
             continue
         why = f" ({row.problem})" if row.problem else ""
         if row.name == "leader":

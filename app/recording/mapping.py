@@ -57,10 +57,6 @@ class SafetyFilter:
         self.gripper_hi = gripper.stroke_max_m
         self.gripper_max_step = safety.gripper_max_step_m
 
-    def near_limit(self, joints: np.ndarray, margin_rad: float = 0.1) -> np.ndarray:
-        joints = np.asarray(joints, dtype=np.float64)
-        return (joints - self.lo < margin_rad) | (self.hi - joints < margin_rad)
-
     def apply(self, target: np.ndarray, target_gripper: float, previous: np.ndarray,
               previous_gripper: float) -> tuple[np.ndarray, float, LimitReport]:
         target = np.asarray(target, dtype=np.float64)

@@ -8,6 +8,7 @@ episode is aborted with a clear message rather than recorded with holes.
 
 from __future__ import annotations
 
+import enum
 import logging
 import queue
 import threading
@@ -21,9 +22,15 @@ from app.datasets.writer import EpisodeDatasetWriter
 log = logging.getLogger(__name__)
 
 
+class OutcomeKind(enum.StrEnum):
+    SAVED = "saved"
+    DISCARDED = "discarded"
+    FAILED = "failed"
+
+
 @dataclass(frozen=True)
 class EpisodeOutcome:
-    kind: str  # "saved" | "discarded" | "failed"
+    kind: OutcomeKind
     episode_index: int | None
     length: int
     message: str = ""
@@ -145,24 +152,24 @@ class RecorderThread:
         length = self._frames_in_episode
         try:
             if writer is None:
-                outcome = EpisodeOutcome("failed", None, 0, self._failed_message or "no episode open")
+                outcome = EpisodeOutcome(OutcomeKind.FAILED, None, 0, self._failed_message or "no episode open")
             elif self._failed_message is not None or not end.save or length == 0:
                 writer.discard()
                 if self._failed_message is not None:
-                    outcome = EpisodeOutcome("failed", None, length, self._failed_message)
+                    outcome = EpisodeOutcome(OutcomeKind.FAILED, None, length, self._failed_message)
                 else:
                     msg = end.reason or ("empty episode" if end.save else "discarded")
-                    outcome = EpisodeOutcome("discarded", None, length, msg)
+                    outcome = EpisodeOutcome(OutcomeKind.DISCARDED, None, length, msg)
             else:
                 saved = writer.save()
-                outcome = EpisodeOutcome("saved", saved.episode_index, saved.length,
+                outcome = EpisodeOutcome(OutcomeKind.SAVED, saved.episode_index, saved.length,
                                          save_latency_s=time.monotonic() - end.requested_at,
                                          timing=end.timing)
         except Exception as exc:  # noqa: BLE001
             log.exception("saving the episode failed")
-            outcome = EpisodeOutcome("failed", None, length, f"{type(exc).__name__}: {exc}")
+            outcome = EpisodeOutcome(OutcomeKind.FAILED, None, length, f"{type(exc).__name__}: {exc}")
         self._failed_message = None
         self._episode_open = False
         self.on_outcome(outcome)
-        if outcome.kind != "failed":
+        if outcome.kind != OutcomeKind.FAILED:
             self._prepare_next()

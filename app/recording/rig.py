@@ -18,6 +18,7 @@ from app.recording.mapping import JointMapping
 from drivers.alicia_d import AliciaD, AliciaDConfig
 from drivers.cameras import Camera, CameraConfig
 from drivers.piper import Piper, PiperConfig
+from drivers.protocols import FollowerDevice, LeaderDevice
 
 log = logging.getLogger(__name__)
 
@@ -52,10 +53,10 @@ class Rig:
         self.config = config
         self.mapping = JointMapping(config.mapping, config.gripper)
         self.sim: SimulatedDevices | None = None
-        self.leader: AliciaD | None = None
-        self.follower: Piper | None = None
+        self.leader: LeaderDevice | None = None
+        self.follower: FollowerDevice | None = None
         self.cameras: dict[str, Camera] = {}
-        self.connected = False
+        self.is_connected = False
 
     # ------------------------------------------------------------------ simulated devices
     def _start_simulation(self) -> dict:
@@ -135,7 +136,7 @@ class Rig:
             # The synthetic operator's day starts once every device is up, so a slow connect
             # (a loaded machine) does not eat into its first demonstration.
             self.sim.clock_start = time.monotonic()
-        self.connected = True
+        self.is_connected = True
 
     def disconnect(self) -> None:
         for camera in self.cameras.values():
@@ -156,7 +157,7 @@ class Rig:
         if self.sim is not None:
             self.sim.stop()
             self.sim = None
-        self.connected = False
+        self.is_connected = False
 
     def __enter__(self) -> "Rig":
         self.connect()

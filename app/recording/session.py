@@ -11,7 +11,6 @@ A tick, with absolute deadlines (``next += period``):
 
 from __future__ import annotations
 
-import enum
 import logging
 import queue
 import sys
@@ -28,24 +27,13 @@ from app.datasets.features import ROBOT_TYPE, build_features
 from app.recording.commands import SESSION_COMMANDS
 from app.recording.health import rig_alerts
 from app.recording.mapping import EngageRamp, SafetyFilter
-from app.recording.recorder import EpisodeOutcome, RecorderThread
+from app.recording.recorder import EpisodeOutcome, OutcomeKind, RecorderThread
 from app.recording.rig import Rig
-from app.recording.snapshot import DeviceRow, EpisodeView, EventLog, Snapshot
+from app.recording.snapshot import DeviceRow, EpisodeState, EpisodeView, EventKind, EventLog, SessionState, Snapshot
 from app.recording.timing import EpisodeTiming
 from app.standardize.worker import StandardizedCopyWorker
 
 log = logging.getLogger(__name__)
-
-
-class State(str, enum.Enum):
-    STARTING = "starting"  # repairing the datasets, connecting the rig
-    DISCONNECTED = "disconnected"
-    IDLE = "idle"
-    ENGAGING = "engaging"
-    TELEOP = "teleop"
-    RECORDING = "recording"
-    SAVING = "saving"
-    ESTOP = "estop"
 
 
 # Commands accepted by ``Session.command``: the session's entries of the command table, and the
@@ -61,7 +49,7 @@ class EpisodeRecord:
 
     number: int  # 1-based within this run
     started_at: float
-    state: str = "recording"  # recording | saving | saved | discarded | failed | aborted
+    state: EpisodeState = EpisodeState.RECORDING
     episode_index: int | None = None
     frames: int = 0
     duration_s: float = 0.0
@@ -89,7 +77,7 @@ class Session:
         self.clock = clock
         self.safety = SafetyFilter(config.safety, config.gripper)
         self.mapping = self.rig.mapping
-        self.state = State.DISCONNECTED
+        self.state = SessionState.DISCONNECTED
         self._commands: queue.Queue = queue.Queue()
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
@@ -140,12 +128,12 @@ class Session:
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> None:
         """Repairs the datasets, starts the writers and connects the rig."""
-        self.state = State.STARTING
+        self.state = SessionState.STARTING
         try:
             self.open_writers()
             self.connect()
         except BaseException:
-            self.state = State.DISCONNECTED
+            self.state = SessionState.DISCONNECTED
             raise
 
     def open_writers(self) -> None:
@@ -190,12 +178,12 @@ class Session:
         from isr.kinematics import PiperKinematics
 
         self._kinematics = PiperKinematics()
-        if not self.rig.connected:
+        if not self.rig.is_connected:
             self.rig.connect()
         state = self.rig.follower.state()
         self.last_command = np.asarray(state.joints_rad, dtype=np.float64).copy()
         self.last_command_gripper = float(state.gripper_m)
-        self.state = State.IDLE
+        self.state = SessionState.IDLE
         self._say(f"connected: {self.rig.describe()}")
 
     def start_loop(self) -> None:
@@ -225,9 +213,9 @@ class Session:
         The loop keeps running while the copies are written: the follower holds under command and
         the snapshots show the copies' progress; no new episode starts meanwhile."""
         self._closing = True
-        if self.state in (State.RECORDING,):
+        if self.state in (SessionState.RECORDING,):
             self.command("save" if save_in_progress else "discard")
-            self._wait_for(lambda: self.state != State.RECORDING, 5.0)
+            self._wait_for(lambda: self.state != SessionState.RECORDING, 5.0)
         self._wait_for(lambda: self._saves_in_flight == 0 and self._episode is None, 60.0)
         if wait_for_copies and self.copier is not None and self._thread is not None:
             self.copier.request_sync()
@@ -243,7 +231,7 @@ class Session:
             self.copier.stop(wait=wait_for_copies)
             self._apply_copier_events(sync=True)
         self.rig.disconnect()
-        self.state = State.DISCONNECTED
+        self.state = SessionState.DISCONNECTED
 
     def _wait_for(self, predicate, timeout: float | None) -> bool:
         deadline = None if timeout is None else time.monotonic() + timeout
@@ -265,7 +253,7 @@ class Session:
             requested = time.monotonic()
             self._estop_requested.set()
             sent = self._send_estop()
-            self.events.append("estop", "emergency stop requested", {
+            self.events.append(EventKind.ESTOP, "emergency stop requested", {
                 "requested_monotonic": requested, "sent_monotonic": time.monotonic() if sent else None})
             return
         self._commands.put((name, kwargs))
@@ -346,39 +334,39 @@ class Session:
         if leader_live and cfg.leader.require_deadman and not leader.left_button:
             leader_live = False
 
-        if self.state == State.ESTOP or self.state == State.DISCONNECTED:
+        if self.state == SessionState.ESTOP or self.state == SessionState.DISCONNECTED:
             return
         target, target_gripper = self.last_command, self.last_command_gripper
-        if leader_live and self.state in (State.ENGAGING, State.TELEOP, State.RECORDING, State.SAVING):
+        if leader_live and self.state in (SessionState.ENGAGING, SessionState.TELEOP, SessionState.RECORDING, SessionState.SAVING):
             mapped = self.mapping.follower_joints(leader.joints_rad)
             mapped_gripper = self.mapping.follower_gripper(leader.gripper)
-            if self.state == State.ENGAGING:
+            if self.state == SessionState.ENGAGING:
                 target, target_gripper = self._ramp.target(mapped, mapped_gripper, now)
             else:
                 target, target_gripper = mapped, mapped_gripper
         # A stale leader (or an idle session) holds: target = the previous command.
-        command, gripper, _report = self.safety.apply(target, target_gripper, self.last_command,
-                                                      self.last_command_gripper)
+        command, gripper, limits = self.safety.apply(target, target_gripper, self.last_command,
+                                                     self.last_command_gripper)
         if self._estop_requested.is_set():
             self._enter_estop()
             return
         self.rig.follower.command(command, gripper)
         self.last_command, self.last_command_gripper = command, gripper
 
-        if self.state == State.ENGAGING and leader_live and self._ramp.finished(now):
+        if self.state == SessionState.ENGAGING and leader_live and self._ramp.finished(now):
             mapped = self.mapping.follower_joints(leader.joints_rad)
             mapped = np.clip(mapped, self.safety.lo, self.safety.hi)
             if np.max(np.abs(command - mapped)) <= cfg.safety.engage_tolerance_rad:
-                self.state = State.TELEOP
+                self.state = SessionState.TELEOP
                 self._say("engaged: the follower tracks the leader")
                 if self._record_after_engage:
                     self._record_after_engage = False
                     self._begin_episode(now)
 
-        if self.state == State.RECORDING:
-            self._record_frame(now, period_error_s, overran, leader_age, follower, command, gripper)
+        if self.state == SessionState.RECORDING:
+            self._record_frame(now, period_error_s, overran, leader_age, follower, command, gripper, limits)
 
-    def _record_frame(self, now, period_error_s, overran, leader_age, follower, command, gripper) -> None:
+    def _record_frame(self, now, period_error_s, overran, leader_age, follower, command, gripper, limits) -> None:
         cfg = self.config
         if follower.stale:
             self._abort_episode(f"follower feedback lost ({follower.stale_reason}); episode aborted")
@@ -418,6 +406,7 @@ class Session:
                                 "lower the camera resolution or use a faster codec")
             return
         self._timing.add_tick(period_error_s, overran, leader_age, now - follower.t_monotonic, now)
+        self._timing.add_limits(limits.clamped_joints, limits.rate_limited_joints)
         self._episode.frames += 1
         self._episode.duration_s = self._timing.duration_s
 
@@ -429,43 +418,43 @@ class Session:
             except queue.Empty:
                 return
             if name == "toggle":
-                if self.state != State.RECORDING and self._abort_unacknowledged:
+                if self.state != SessionState.RECORDING and self._abort_unacknowledged:
                     # The operator was mid-demonstration when the episode was aborted; their next
                     # press is the "stop" they had planned, not a new start.
                     self._abort_unacknowledged = False
                     self._say("abort acknowledged; press the button again to record a new episode")
                     continue
-                name = "save" if self.state == State.RECORDING else "start"
+                name = "save" if self.state == SessionState.RECORDING else "start"
             if name == "reset":
                 self._reset(follower)
-            elif self.state == State.ESTOP:
+            elif self.state == SessionState.ESTOP:
                 self._say(f"{name!r} ignored: emergency stop is active — reset first")
             elif name == "engage":
                 self._engage(now, follower)
             elif name == "disengage":
-                if self.state == State.RECORDING:
+                if self.state == SessionState.RECORDING:
                     self._end_episode(save=False, reason="disengaged while recording")
-                if self.state in (State.ENGAGING, State.TELEOP, State.SAVING):
-                    self.state = State.IDLE
+                if self.state in (SessionState.ENGAGING, SessionState.TELEOP, SessionState.SAVING):
+                    self.state = SessionState.IDLE
                     self._say("disengaged: the follower holds its pose")
             elif name == "start" and self._closing:
                 self._say("shutting down: no new episode is started")
             elif name == "start":
-                if self.state in (State.TELEOP, State.SAVING):
+                if self.state in (SessionState.TELEOP, SessionState.SAVING):
                     self._begin_episode(now)
-                elif self.state in (State.IDLE, State.ENGAGING):
+                elif self.state in (SessionState.IDLE, SessionState.ENGAGING):
                     self._record_after_engage = True
-                    if self.state == State.IDLE:
+                    if self.state == SessionState.IDLE:
                         self._engage(now, follower)
-                elif self.state == State.RECORDING:
+                elif self.state == SessionState.RECORDING:
                     self._say("already recording")
             elif name == "save":
-                if self.state == State.RECORDING:
+                if self.state == SessionState.RECORDING:
                     self._end_episode(save=True)
                 else:
                     self._say("nothing to save: not recording")
             elif name == "discard":
-                if self.state == State.RECORDING:
+                if self.state == SessionState.RECORDING:
                     self._end_episode(save=False, reason="discarded by the operator")
                 else:
                     self._say("nothing to discard: not recording")
@@ -473,7 +462,7 @@ class Session:
                 self._stop.set()
 
     def _engage(self, now: float, follower) -> None:
-        if self.state not in (State.IDLE,):
+        if self.state not in (SessionState.IDLE,):
             return
         if follower.stale:
             self._say(f"cannot engage: follower feedback is stale ({follower.stale_reason})")
@@ -483,7 +472,7 @@ class Session:
         self.last_command_gripper = float(follower.gripper_m)
         self._ramp = EngageRamp(self.last_command, self.last_command_gripper,
                                 self.config.safety.engage_ramp_s, now)
-        self.state = State.ENGAGING
+        self.state = SessionState.ENGAGING
         self._say("engaging: ramping the follower to the leader's pose")
 
     def _begin_episode(self, now: float) -> None:
@@ -493,14 +482,14 @@ class Session:
         self.episodes.append(self._episode)
         self._episodes_changed = True
         self.recorder.begin(self.config.task)
-        self.state = State.RECORDING
+        self.state = SessionState.RECORDING
         self._say(f"recording episode {self._episode.number}")
 
     def _end_episode(self, *, save: bool, reason: str = "") -> None:
         record = self._episode
         timing = self._timing.summary() if self._timing is not None else None
         record.timing = timing
-        record.state = "saving" if save else "discarded"
+        record.state = EpisodeState.SAVING if save else EpisodeState.DISCARDED
         if not save:
             record.message = reason
         self._saves_in_flight += 1
@@ -509,7 +498,7 @@ class Session:
         self._episode = None
         self._episodes_changed = True
         self._timing = None
-        self.state = State.SAVING if save else State.TELEOP
+        self.state = SessionState.SAVING if save else SessionState.TELEOP
         self._say(f"episode {record.number}: {'saving' if save else reason}")
 
     def _abort_episode(self, message: str) -> None:
@@ -519,8 +508,8 @@ class Session:
         if self._episode is not None:
             record = self._episode
             self._end_episode(save=False, reason=message)
-            record.state = "aborted"
-        self._say(message, kind="episode" if record else "message",
+            record.state = EpisodeState.ABORTED
+        self._say(message, kind=EventKind.EPISODE if record else EventKind.MESSAGE,
                   data=record.view().to_wire() if record else None)
 
     def _send_estop(self) -> bool:
@@ -537,19 +526,19 @@ class Session:
     def _enter_estop(self) -> None:
         """Tick thread: the in-progress episode is discarded (its end is not a demonstration)."""
         self._estop_requested.clear()
-        if self.state == State.ESTOP:
+        if self.state == SessionState.ESTOP:
             return
-        if self.state == State.RECORDING and self._episode is not None:
+        if self.state == SessionState.RECORDING and self._episode is not None:
             record = self._episode
             self._end_episode(save=False, reason="emergency stop")
-            record.state = "aborted"
+            record.state = EpisodeState.ABORTED
         self._ramp = None
         self._record_after_engage = False
-        self.state = State.ESTOP
+        self.state = SessionState.ESTOP
         self._say("EMERGENCY STOP: the follower is stopped; reset to continue")
 
     def _reset(self, follower) -> None:
-        if self.state != State.ESTOP:
+        if self.state != SessionState.ESTOP:
             self._say("reset ignored: no emergency stop is active")
             return
         try:
@@ -560,7 +549,7 @@ class Session:
         state = self.rig.follower.state()
         self.last_command = np.clip(np.asarray(state.joints_rad, dtype=np.float64), self.safety.lo, self.safety.hi)
         self.last_command_gripper = float(state.gripper_m)
-        self.state = State.IDLE
+        self.state = SessionState.IDLE
         self._say("emergency stop cleared: the follower is enabled and holds; engage to continue")
 
     # ------------------------------------------------------------------ results from other threads
@@ -573,31 +562,31 @@ class Session:
             self._episodes_changed = True
             self._saves_in_flight = max(0, self._saves_in_flight - 1)
             record = self._pending_records.popleft() if self._pending_records else None
-            if self.state == State.SAVING and self._saves_in_flight == 0:
-                self.state = State.TELEOP
+            if self.state == SessionState.SAVING and self._saves_in_flight == 0:
+                self.state = SessionState.TELEOP
             if record is None:
                 continue
-            if outcome.kind == "saved":
-                record.state = "saved"
+            if outcome.kind == OutcomeKind.SAVED:
+                record.state = EpisodeState.SAVED
                 record.episode_index = outcome.episode_index
                 record.frames = outcome.length
                 record.save_latency_s = outcome.save_latency_s
                 self.saved_count += 1
                 self._say(f"episode {record.number} saved as index {outcome.episode_index} "
                           f"({outcome.length} frames, {outcome.save_latency_s:.2f} s)",
-                          kind="episode", data=record.view().to_wire())
+                          kind=EventKind.EPISODE, data=record.view().to_wire())
                 self._write_timing(outcome)
                 if self.copier is not None:
                     self.copier.request_sync()
                 for callback in self._on_saved_callbacks:
                     callback(record)
-            elif outcome.kind == "failed":
-                record.state = "failed"
+            elif outcome.kind == OutcomeKind.FAILED:
+                record.state = EpisodeState.FAILED
                 record.message = outcome.message
                 self._say(f"episode {record.number} could not be saved: {outcome.message}",
-                          kind="episode", data=record.view().to_wire())
-            elif record.state != "aborted":
-                record.state = "discarded"
+                          kind=EventKind.EPISODE, data=record.view().to_wire())
+            elif record.state != EpisodeState.ABORTED:
+                record.state = EpisodeState.DISCARDED
 
     def _apply_copier_events(self, *, sync: bool = False) -> None:
         """Runs every tick: one non-blocking poll, and work only when a copy finished (or with
@@ -628,7 +617,7 @@ class Session:
     def _to_realtime_ns(self, monotonic_s: float) -> int:
         return int(monotonic_s * 1e9) + self._realtime_offset_ns
 
-    def _say(self, message: str, *, kind: str = "message", data: dict | None = None) -> None:
+    def _say(self, message: str, *, kind: EventKind = EventKind.MESSAGE, data: dict | None = None) -> None:
         log.info(message)
         self.messages.append(message)
         self.events.append(kind, message, data)
@@ -641,7 +630,7 @@ class Session:
     def isr_pending(self) -> int:
         """Saved raw episodes of this run whose standardized copy is not written yet."""
         done = {e for e, _k, _t in (self.copier.completed if self.copier else [])}
-        pending = sum(1 for r in self.episodes if r.state == "saved" and r.episode_index not in done)
+        pending = sum(1 for r in self.episodes if r.state == EpisodeState.SAVED and r.episode_index not in done)
         if self.copier is not None and self.copier.busy:
             pending = max(pending, 1)
         return pending
@@ -649,7 +638,7 @@ class Session:
     @property
     def ready(self) -> bool:
         return (self._episode is None and self._saves_in_flight == 0 and self.isr_pending == 0
-                and self.state not in (State.RECORDING, State.SAVING))
+                and self.state not in (SessionState.RECORDING, SessionState.SAVING))
 
     def snapshot(self) -> Snapshot:
         """The newest snapshot the tick published; built now when the loop does not run."""
@@ -711,7 +700,7 @@ class Session:
             devices=devices,
             alerts=self._alerts,
             ready=(current is None and self._saves_in_flight == 0 and self._isr_pending == 0
-                   and self.state not in (State.RECORDING, State.SAVING)),
+                   and self.state not in (SessionState.RECORDING, SessionState.SAVING)),
             last_event_seq=self.events.last_seq,
         )
 

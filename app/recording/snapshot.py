@@ -10,11 +10,54 @@ Pure data: no numpy, no drivers, so user interfaces import it without the record
 
 from __future__ import annotations
 
+import enum
 import math
 import threading
 import time
 from collections import deque
 from dataclasses import asdict, dataclass, field, fields
+
+
+class SessionState(enum.StrEnum):
+    """What the recording session is doing (the state machine of the control tick)."""
+
+    STARTING = "starting"  # repairing the datasets, connecting the rig
+    DISCONNECTED = "disconnected"
+    IDLE = "idle"
+    ENGAGING = "engaging"
+    TELEOP = "teleop"
+    RECORDING = "recording"
+    SAVING = "saving"
+    ESTOP = "estop"
+    FAILED = "failed"  # the daemon could not start the session (reported, never entered by the tick)
+
+
+class EpisodeState(enum.StrEnum):
+    """Where an episode of this run stands."""
+
+    RECORDING = "recording"
+    SAVING = "saving"
+    SAVED = "saved"
+    DISCARDED = "discarded"
+    FAILED = "failed"  # the save did not succeed
+    ABORTED = "aborted"  # a fault or an e-stop ended it
+
+
+class EventKind(enum.StrEnum):
+    MESSAGE = "message"  # something the session says
+    ALERT = "alert"  # a device faulted or recovered
+    EPISODE = "episode"  # an episode was saved, aborted or failed to save
+    ESTOP = "estop"  # an emergency stop was sent
+    FAILED = "failed"  # the daemon could not start the session
+    GAP = "gap"  # events a client missed because the log no longer holds them
+
+
+class Health(enum.StrEnum):
+    """A device as the operator reads it."""
+
+    OK = "ok"
+    WARN = "warn"
+    FAULT = "fault"
 
 
 def _rounded(values, digits: int = 5):
@@ -41,7 +84,7 @@ class DeviceRow:
     """One device's health as the operator sees it."""
 
     name: str
-    health: str  # ok | warn | fault
+    health: Health
     status: str
     rate: str
     age: str
@@ -55,7 +98,7 @@ class EpisodeView:
     """One episode of this run (the TUI's episode list)."""
 
     number: int  # 1-based within this run
-    state: str  # recording | saving | saved | discarded | failed | aborted
+    state: EpisodeState
     episode_index: int | None = None
     frames: int = 0
     duration_s: float = 0.0
@@ -78,14 +121,16 @@ class EpisodeView:
 
     @classmethod
     def from_wire(cls, data: dict) -> "EpisodeView":
-        return cls(**{f.name: data.get(f.name, f.default) for f in fields(cls)})
+        values = {f.name: data.get(f.name, f.default) for f in fields(cls)}
+        values["state"] = EpisodeState(values["state"])
+        return cls(**values)
 
 
 @dataclass(frozen=True)
 class Snapshot:
     """A consistent view of the session at one control tick."""
 
-    state: str
+    state: SessionState
     task: str = ""
     episode_number: int | None = None  # the episode being recorded
     episode_elapsed_s: float = 0.0
@@ -151,7 +196,7 @@ class Snapshot:
     def from_wire(cls, data: dict) -> "Snapshot":
         progress = data.get("isr_progress")
         return cls(
-            state=data["state"],
+            state=SessionState(data["state"]),
             task=data.get("task", ""),
             episode_number=data.get("episode_number"),
             episode_elapsed_s=float(data.get("episode_elapsed_s") or 0.0),
@@ -173,7 +218,7 @@ class Snapshot:
             isr_progress=None if progress is None else tuple(progress),
             episodes=tuple(EpisodeView.from_wire(e) for e in data.get("episodes") or ()),
             messages=tuple(data.get("messages") or ()),
-            devices=tuple(DeviceRow(**d) for d in data.get("devices") or ()),
+            devices=tuple(DeviceRow(**{**d, "health": Health(d["health"])}) for d in data.get("devices") or ()),
             alerts=tuple(data.get("alerts") or ()),
             ready=bool(data.get("ready")),
             last_event_seq=int(data.get("last_event_seq") or 0),
@@ -186,7 +231,7 @@ class Event:
 
     seq: int
     t: float  # time.time() of the event
-    kind: str  # message | alert | episode | estop | failed
+    kind: EventKind
     text: str
     data: dict = field(default_factory=dict)
 
@@ -195,7 +240,7 @@ class Event:
 
     @classmethod
     def from_wire(cls, data: dict) -> "Event":
-        return cls(seq=int(data["seq"]), t=float(data.get("t") or 0.0), kind=str(data.get("kind", "message")),
+        return cls(seq=int(data["seq"]), t=float(data.get("t") or 0.0), kind=EventKind(data.get("kind", "message")),
                    text=str(data.get("text", "")), data=dict(data.get("data") or {}))
 
 
@@ -207,7 +252,7 @@ class EventLog:
         self._lock = threading.Lock()
         self._seq = 0
 
-    def append(self, kind: str, text: str, data: dict | None = None, *, t: float | None = None) -> Event:
+    def append(self, kind: EventKind, text: str, data: dict | None = None, *, t: float | None = None) -> Event:
         with self._lock:
             self._seq += 1
             event = Event(self._seq, time.time() if t is None else t, kind, text, dict(data or {}))

@@ -31,6 +31,8 @@ class EpisodeTiming:
     camera_ages_s: dict[str, list[float]] = field(default_factory=dict)
     camera_repeats: dict[str, int] = field(default_factory=dict)  # tick reused the previous frame
     camera_skipped: dict[str, int] = field(default_factory=dict)  # captured frames never recorded
+    clamped_ticks: int = 0  # ticks whose command a joint limit cut
+    rate_limited_ticks: int = 0  # ticks whose command the per-tick step limit cut
     _last_camera_index: dict[str, int] = field(default_factory=dict)
     started_at: float | None = None
     ended_at: float | None = None
@@ -45,6 +47,11 @@ class EpisodeTiming:
         self.period_errors_s.append(period_error_s)
         self.leader_ages_s.append(leader_age_s)
         self.follower_ages_s.append(follower_age_s)
+
+    def add_limits(self, clamped_joints: int, rate_limited_joints: int) -> None:
+        """What the safety filter did to this tick's command (see app.recording.mapping.LimitReport)."""
+        self.clamped_ticks += int(clamped_joints > 0)
+        self.rate_limited_ticks += int(rate_limited_joints > 0)
 
     def add_camera(self, name: str, age_s: float, frame_index: int) -> None:
         self.camera_ages_s.setdefault(name, []).append(age_s)
@@ -94,4 +101,6 @@ class EpisodeTiming:
             "camera_repeated_frames": dict(self.camera_repeats),
             "camera_skipped_frames": dict(self.camera_skipped),
             "late_ticks": self.late_ticks(),
+            "clamped_ticks": self.clamped_ticks,
+            "rate_limited_ticks": self.rate_limited_ticks,
         }

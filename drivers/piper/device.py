@@ -542,7 +542,7 @@ class Piper:
 
     # --- lifecycle ------------------------------------------------------------------------------
     @property
-    def connected(self) -> bool:
+    def is_connected(self) -> bool:
         return self._bus is not None
 
     def connect(self) -> None:

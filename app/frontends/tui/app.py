@@ -15,6 +15,7 @@ quitting leaves the daemon running.
 from __future__ import annotations
 
 import contextlib
+import enum
 import logging
 import os
 import signal
@@ -32,7 +33,8 @@ from textual.containers import Horizontal, Vertical
 from textual.screen import ModalScreen, Screen
 from textual.widgets import Button, Footer, Header, Input, Label, ProgressBar, Static
 
-from app.frontends.client import DaemonClient, NotConnectedError
+from app.frontends.client import ConnectionStatus, DaemonClient, NotConnectedError
+from app.recording.snapshot import EventKind, SessionState
 from app.frontends.tui.preview import IsrPreview, load_preview
 from app.frontends.tui.widgets import (
     AlertBar,
@@ -58,9 +60,19 @@ SNAPSHOT_INTERVAL_S = 0.1  # the screen follows the daemon at 10 Hz
 # redraw that takes a core at the wrong moment would otherwise delay a thread of the daemon that
 # holds the interpreter lock the control tick is waiting for. The preview process goes lower still.
 UI_NICENESS = 10
-MESSAGE_KINDS = ("message", "episode", "alert", "estop", "failed")
+MESSAGE_KINDS = (EventKind.MESSAGE, EventKind.EPISODE, EventKind.ALERT, EventKind.ESTOP, EventKind.FAILED)
 
 PreviewLoader = Callable[[int], IsrPreview]
+
+
+class Phase(enum.StrEnum):
+    """What the screen can show: the daemon's session, or why not."""
+
+    CONNECTING = "connecting"  # no connection yet, or the daemon is still opening the session
+    RUNNING = "running"
+    LOST = "lost"  # the connection dropped; reconnecting
+    FAILED = "failed"  # the daemon could not start the session
+    CLOSING = "closing"  # the daemon is shutting down at this screen's request
 
 
 class ProcessPreviewLoader:
@@ -289,7 +301,7 @@ class MainScreen(Screen):
             phase = app.phase
             snapshot = app.client.snapshot
             banner = self.query_one(StateBanner)
-            if snapshot is None or phase in ("connecting", "failed"):
+            if snapshot is None or phase in (Phase.CONNECTING, Phase.FAILED):
                 banner.state = phase
                 banner.timer = ""
                 self.query_one(AlertBar).alerts = app.connection_alerts()
@@ -303,7 +315,7 @@ class MainScreen(Screen):
     def _show(self, snapshot, phase: str) -> None:
         self.last_snapshot = snapshot
         banner = self.query_one(StateBanner)
-        banner.state = "lost" if phase == "lost" else snapshot.state
+        banner.state = "lost" if phase == Phase.LOST else snapshot.state
         recording = snapshot.state == "recording"
         banner.timer = (f"episode {snapshot.episode_number}  {format_duration(snapshot.episode_elapsed_s)}"
                         if recording and snapshot.episode_number is not None else "")
@@ -376,7 +388,7 @@ class MainScreen(Screen):
 
     def action_edit_task(self) -> None:
         snapshot = self.app.client.snapshot
-        if snapshot is None or not self.app.client.connected:
+        if snapshot is None or not self.app.client.is_connected:
             self.notify("not connected to the recording daemon", severity="error")
             return
 
@@ -450,22 +462,21 @@ class TeleopApp(App[int]):
         return self.daemon is not None or (self.hello or {}).get("launched_by") == "tui"
 
     @property
-    def phase(self) -> str:
-        """connecting | running | lost (connection dropped, reconnecting) | failed | closing"""
+    def phase(self) -> Phase:
         if self.closing:
-            return "closing"
+            return Phase.CLOSING
         if self.failure is not None:
-            return "failed"
+            return Phase.FAILED
         client, snapshot = self.client, self.client.snapshot
-        if client.status == "connecting" or snapshot is None:
-            return "connecting"
-        if client.status != "connected":
-            return "lost"
-        if snapshot.state == "starting":
-            return "connecting"
-        if snapshot.state == "failed":
-            return "failed"
-        return "running"
+        if client.status == ConnectionStatus.CONNECTING or snapshot is None:
+            return Phase.CONNECTING
+        if client.status != ConnectionStatus.CONNECTED:
+            return Phase.LOST
+        if snapshot.state == SessionState.STARTING:
+            return Phase.CONNECTING
+        if snapshot.state == SessionState.FAILED:
+            return Phase.FAILED
+        return Phase.RUNNING
 
     def follow_daemon(self) -> None:
         """Takes the new events and watches the daemon process; runs on the refresh timer."""
@@ -475,7 +486,7 @@ class TeleopApp(App[int]):
         for event in self.client.pop_events():
             if event.kind in MESSAGE_KINDS:
                 self.message_lines.append(event.text)
-            if event.kind == "failed" and self.failure is None:
+            if event.kind == EventKind.FAILED and self.failure is None:
                 self.failure = event.data.get("reason") or event.text
         if self.closing:
             self._follow_shutdown()
@@ -493,10 +504,10 @@ class TeleopApp(App[int]):
 
     def connection_alerts(self) -> tuple[str, ...]:
         phase = self.phase
-        if phase == "lost":
+        if phase == Phase.LOST:
             return (f"connection to the recording daemon lost ({self.client.last_error}); reconnecting… "
                     "The recording goes on in the daemon: the leader's button still starts and saves episodes.",)
-        if phase == "connecting" and self.client.status != "connected":
+        if phase == Phase.CONNECTING and self.client.status != ConnectionStatus.CONNECTED:
             return (f"connecting to the recording daemon… ({self.client.last_error or self.client.path})",)
         return ()
 
@@ -572,9 +583,9 @@ class TeleopApp(App[int]):
         if self.closing:
             return
         snapshot = self.client.snapshot
-        if self.phase == "failed" or not self.stops_daemon_on_quit:
-            self.leave(1 if self.phase == "failed" else 0)
-        elif not self.client.connected or snapshot is None:
+        if self.phase == Phase.FAILED or not self.stops_daemon_on_quit:
+            self.leave(1 if self.phase == Phase.FAILED else 0)
+        elif not self.client.is_connected or snapshot is None:
             self.begin_shutdown("save")
         elif snapshot.state == "recording":
             self.push_screen(QuitDialog(recording=True, pending=snapshot.isr_pending), self._quit_answer)
@@ -613,7 +624,7 @@ class TeleopApp(App[int]):
             code = self.daemon.poll()
             if code is not None:
                 self.leave(0 if code == 0 else 1)
-        elif self.client.status != "connected":
+        elif self.client.status != ConnectionStatus.CONNECTED:
             self.leave(0)  # the daemon closed its socket: it has exited
 
     def leave(self, code: int) -> None:
