@@ -40,18 +40,22 @@ def test_a_non_editable_install_finds_its_config_and_robot_model_from_anywhere(t
     probe = ("import app, isr_teleop_config\n"
              "from app.config import DEFAULT_CONFIG, load_config\n"
              "from isr.kinematics import PiperKinematics\n"
+             "import can.interfaces\n"
              "config = load_config()\n"
              "fk = PiperKinematics()\n"
-             "print(app.__file__); print(DEFAULT_CONFIG); print(fk.urdf_path); print(config.fps)\n")
+             "print(app.__file__); print(DEFAULT_CONFIG); print(fk.urdf_path); print(config.fps)\n"
+             # python-can found the unix_can interface through the wheel's entry point alone.
+             "print(':'.join(can.interfaces.BACKENDS['unix_can']))\n")
     # The installed copy comes first on the path (the dependencies stay those of this interpreter).
     env = dict(os.environ, PYTHONPATH=str(target))
     run = subprocess.run([sys.executable, "-c", probe], cwd=elsewhere, env=env, capture_output=True, text=True,
                          timeout=120)
     assert run.returncode == 0, run.stderr[-3000:]
-    app_file, config_file, urdf_file, fps = run.stdout.split()
+    app_file, config_file, urdf_file, fps, can_interface = run.stdout.split()
     for path in (app_file, config_file, urdf_file):
         assert Path(path).is_relative_to(target), path
     assert fps == "30"
+    assert can_interface == "drivers.unix_can.bus:UnixCanBus"
     cli = subprocess.run([sys.executable, "-m", "app", "resample", "--help"], cwd=elsewhere, env=env,
                          capture_output=True, text=True, timeout=120)
     assert cli.returncode == 0 and "SRC_ROOT" in cli.stdout, cli.stderr[-3000:]
