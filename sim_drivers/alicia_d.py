@@ -153,6 +153,11 @@ class SimAliciaD:
         self.stop()
 
     @property
+    def slave_fd(self) -> int | None:
+        """The simulator's own descriptor of the pty slave (open while it runs)."""
+        return self._slave_fd
+
+    @property
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 

@@ -8,6 +8,7 @@ dataset can be checked frame by frame against what the camera produced (`decode_
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -16,6 +17,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from drivers.cameras.base import SourceFrame
 from isr.kinematics import PiperKinematics
 
 VIEWS = ("front", "wrist")
@@ -377,7 +379,19 @@ class SimCameraSource:
         self._next_deadline = self._opened_at
         return self.fps
 
+    def align_to(self, epoch: float) -> None:
+        """Capture deadlines at ``epoch + k / fps`` (time.monotonic): cameras aligned to one epoch
+        expose together, as hardware-synchronised ones do."""
+        period = 1.0 / self.fps
+        now = time.monotonic()
+        self._next_deadline = epoch + max(0, math.ceil((now - epoch) / period)) * period
+
     def read(self) -> np.ndarray | None:
+        frame = self.read_frame()
+        return None if frame is None else frame.image
+
+    def read_frame(self) -> SourceFrame | None:
+        """The next frame with its number and capture deadline (CLOCK_MONOTONIC, ms)."""
         if not self._open:
             return None
         period = 1.0 / self.fps
@@ -393,10 +407,12 @@ class SimCameraSource:
         if not self._open:
             return None
         joints, gripper_m = self.pose_source()
-        image = self.render(joints, gripper_m, frame_index=self._next_frame_number, update_scene=True)
+        number, deadline = self._next_frame_number, self._next_deadline
+        image = self.render(joints, gripper_m, frame_index=number, update_scene=True)
         self._next_frame_number += 1
         self._next_deadline += period
-        return image
+        return SourceFrame(image=image, frame_number=number, device_timestamp_ms=deadline * 1e3,
+                           timestamp_domain="system_monotonic")
 
     def close(self) -> None:
         self._open = False
