@@ -156,6 +156,21 @@ class OperatorSettings:
     press_buttons: bool = True  # false: it moves the leader but leaves start/stop to the keys or ctl
 
 
+# Unix socket paths (the sim-rig's control and CAN sockets live in its runtime directory) hold at
+# most 107 bytes on Linux.
+MAX_SOCKET_PATH_BYTES = 107
+SIM_RIG_SOCKET_NAMES = ("control.sock", "can.sock")
+
+
+@dataclass(frozen=True)
+class SimRigSettings:
+    """Where the simulated devices run (simulated rig only)."""
+
+    in_recording_process: bool = False  # true: inside the recording process (for comparisons only)
+    runtime_dir: Path = Path("/tmp/isr-teleop-sim")  # publication, control socket, CAN socket, leader link
+    start_timeout_s: float = 30.0
+
+
 @dataclass(frozen=True)
 class RigConfig:
     source: Path
@@ -176,6 +191,7 @@ class RigConfig:
     daemon: DaemonSettings = DaemonSettings()
     operator: OperatorSettings = OperatorSettings()
     timing: TimingSettings = TimingSettings()
+    sim_rig: SimRigSettings = SimRigSettings()
 
     @property
     def period_s(self) -> float:
@@ -458,6 +474,23 @@ def _operator(s: _Section) -> OperatorSettings:
     return out
 
 
+def _sim_rig(s: _Section, base_dir: Path) -> SimRigSettings:
+    runtime_dir = Path(s.string("runtime_dir", "/tmp/isr-teleop-sim")).expanduser()
+    if not runtime_dir.is_absolute():
+        runtime_dir = (base_dir / runtime_dir).resolve()
+    longest = max(len(str(runtime_dir / name).encode()) for name in SIM_RIG_SOCKET_NAMES)
+    if longest > MAX_SOCKET_PATH_BYTES:
+        raise ConfigError(f"{s.key('runtime_dir')} = {str(runtime_dir)!r}: its sockets' paths would be {longest} "
+                          f"bytes, at most {MAX_SOCKET_PATH_BYTES} fit a Unix socket; choose a shorter directory")
+    out = SimRigSettings(
+        in_recording_process=s.boolean("in_recording_process", False),
+        runtime_dir=runtime_dir,
+        start_timeout_s=s.number("start_timeout_s", 30.0, lo=0.0, lo_open=True, hi=600.0),
+    )
+    s.check_unknown()
+    return out
+
+
 # --------------------------------------------------------------------------- entry points
 def parse_config(data: dict, source: Path = DEFAULT_CONFIG, *, base_dir: Path | None = None) -> RigConfig:
     """Validates a parsed TOML document. Relative dataset roots resolve against ``base_dir``
@@ -527,6 +560,7 @@ def parse_config(data: dict, source: Path = DEFAULT_CONFIG, *, base_dir: Path | 
         daemon=_daemon(top.table("daemon")),
         operator=_operator(top.table("operator")),
         timing=_timing(top.table("timing")),
+        sim_rig=_sim_rig(top.table("sim_rig"), base_dir or Path.cwd()),
     )
     top.check_unknown()
     return config

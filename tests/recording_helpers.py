@@ -25,13 +25,16 @@ _channels = itertools.count()
 
 def sim_config(root: Path, *, name: str = "ds", operator_idle_s: float = 1000.0, time_scale: float = 1.0,
                 **dataset_overrides):
-    """The simulated rig on its own CAN channel and socket. A large ``operator_idle_s`` keeps
-    the synthetic operator at rest, so only the test's commands start and stop episodes."""
+    """The simulated rig on its own CAN channel, socket and sim-rig runtime directory. A large
+    ``operator_idle_s`` keeps the synthetic operator at rest, so only the test's commands start
+    and stop episodes."""
     config = with_overrides(load_config(), root=root, name=name)
-    channel = f"test-can-{os.getpid()}-{next(_channels)}"
+    number = next(_channels)
+    channel = f"test-can-{os.getpid()}-{number}"
     return replace(
         config,
         follower=replace(config.follower, channel=channel),
+        sim_rig=replace(config.sim_rig, runtime_dir=root / f"sim-{number}"),
         operator=replace(config.operator, idle_s=operator_idle_s, time_scale=time_scale),
         daemon=replace(config.daemon, socket_path=root / f"ctl-{channel}.sock"),
         dataset=replace(config.dataset, **dataset_overrides),
@@ -84,8 +87,8 @@ def video_stamps(dataset_dir: Path, episode_index: int, key: str) -> list[int]:
 
 
 def write_sim_config(path: Path, root: Path, channel: str) -> Path:
-    """config/sim.toml on its own CAN channel and socket, datasets under ``root``/crash, the
-    synthetic operator recording short episodes on its own (idle 1 s, 3x speed)."""
+    """config/sim.toml on its own CAN channel, socket and sim-rig directory, datasets under
+    ``root``/crash, the synthetic operator recording short episodes on its own (idle 1 s, 3x speed)."""
     text = (CONFIG_DIR / "sim.toml").read_text()
     replacements = {
         r'^channel = .*$': f'channel = "{channel}"',
@@ -95,6 +98,7 @@ def write_sim_config(path: Path, root: Path, channel: str) -> Path:
         r'^root = .*$': f'root = "{root}"',
         r'^name = "sim_demo".*$': 'name = "crash"',
         r'^socket_path = .*$': f'socket_path = "{path.parent / (channel + ".sock")}"',
+        r'^runtime_dir = .*$': f'runtime_dir = "{path.parent / "sim"}"',
     }
     for pattern, value in replacements.items():
         text, n = re.subn(pattern, value, text, count=1, flags=re.M)

@@ -89,6 +89,29 @@ def _cmd_tui(args) -> int:
     return run_tui(socket_path=config.daemon.socket_path, attach=False, config=config, config_path=args.config)
 
 
+def _cmd_sim_rig(args) -> int:
+    """The simulated devices in this process until stopped (record, tui and demo start it themselves)."""
+    from sim_drivers.rig import run_sim_rig
+    from sim_drivers.rig_publication import SimRigError
+    from sim_drivers.rig_spec import SimRigSpec, SimRigSpecError
+
+    try:
+        if args.spec is not None:
+            spec = SimRigSpec.read(args.spec)
+        else:
+            from app.recording.sim_rig import spec_for
+
+            config = load_config(args.config)
+            if not config.simulated:
+                print(f"config error: {config.source}: rig.simulated = false: this config is a real rig", file=sys.stderr)
+                return 2
+            spec = spec_for(config)
+        return run_sim_rig(spec, owner_pid=args.owner_pid, announce=lambda text: print(text, flush=True))
+    except (SimRigError, SimRigSpecError, OSError) as exc:
+        print(f"sim-rig error: {exc}", file=sys.stderr)
+        return 1
+
+
 def _cmd_demo(args) -> int:
     from app.frontends.demo import run_demo
 
@@ -250,6 +273,17 @@ def build_parser() -> argparse.ArgumentParser:
                      help="only attach to a running daemon (e.g. under systemd); quitting leaves it running")
     tui.set_defaults(func=_cmd_tui)
 
+    sim = sub.add_parser("sim-rig", help="run the simulated leader, follower, cameras and operator until stopped",
+                         description="The simulated rig in a process of its own: the Alicia-D leader on a "
+                                     "pseudo-terminal, the Piper on a CAN bus (python-can interface unix_can), the "
+                                     "cameras in shared memory and the synthetic operator. It prints and publishes "
+                                     "where each device is reached ([sim_rig].runtime_dir/sim-rig.json) and stops on "
+                                     "SIGTERM or Ctrl-C. record, tui and demo start one themselves unless one runs.")
+    sim.add_argument("--config", type=Path, default=None, help="rig config (default: config/sim.toml)")
+    sim.add_argument("--spec", type=Path, default=None, help=argparse.SUPPRESS)  # written by a recording process
+    sim.add_argument("--owner-pid", type=int, default=None, help=argparse.SUPPRESS)  # ends with that process
+    sim.set_defaults(func=_cmd_sim_rig)
+
     demo = sub.add_parser("demo", help="record three simulated episodes and print what was written")
     demo.add_argument("--config", type=Path, default=None)
     demo.add_argument("--root", type=Path, default=None)
@@ -332,6 +366,7 @@ def main(argv: list[str] | None = None) -> int:
         from drivers.alicia_d import AliciaDError
         from drivers.cameras import CameraError
         from drivers.piper import PiperError
+        from sim_drivers.rig_publication import SimRigError
 
         if isinstance(exc, DatasetError):
             print(f"dataset error: {exc}", file=sys.stderr)
@@ -339,7 +374,7 @@ def main(argv: list[str] | None = None) -> int:
         if isinstance(exc, ControlError):
             print(f"error: {exc}", file=sys.stderr)
             return 1
-        if isinstance(exc, (AliciaDError, PiperError, CameraError)):
+        if isinstance(exc, (AliciaDError, PiperError, CameraError, SimRigError)):
             print(f"rig error: {exc}", file=sys.stderr)
             return 1
         raise

@@ -84,7 +84,8 @@ def camera_row(name: str, camera, settings) -> DeviceRow:
 
 
 def rig_rows(rig, config) -> tuple[DeviceRow, ...]:
-    rows = [leader_row(rig.leader), follower_row(rig.follower, config.follower.channel)]
+    channel = getattr(rig, "follower_channel", config.follower.channel)  # the sim-rig's bus, when it has one
+    rows = [leader_row(rig.leader), follower_row(rig.follower, channel)]
     for cam in config.cameras:
         rows.append(camera_row(cam.name, rig.cameras.get(cam.name), cam))
     return tuple(rows)

@@ -1,13 +1,17 @@
 """Builds the devices a config describes: the real rig, or the simulated one.
 
 The simulated rig replaces only the devices. The application talks to the same driver classes
-either way: ``AliciaD`` opens the simulator's pseudo-terminal, ``Piper`` joins the simulator's
-python-can virtual bus, and each ``Camera`` reads a rendered frame source.
+either way: ``AliciaD`` opens the simulator's serial port (a pseudo-terminal), ``Piper`` joins the
+simulator's CAN bus and each ``Camera`` reads a frame source. The simulators run in a process of
+their own (`app.recording.sim_rig`), reached through those transports alone, so this process
+carries on the simulated rig what it carries on the real one. ``[sim_rig].in_recording_process``
+runs them here instead (a python-can virtual bus, renderers as the cameras' sources), to compare.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import time
 from dataclasses import dataclass, field
 
@@ -15,6 +19,7 @@ import numpy as np
 
 from app.config import RigConfig
 from app.recording.mapping import JointMapping
+from app.recording.sim_rig import SimRigConnection, connect_sim_rig
 from drivers.alicia_d import AliciaD, AliciaDConfig
 from drivers.cameras import Camera, CameraConfig
 from drivers.piper import Piper, PiperConfig
@@ -52,13 +57,36 @@ class Rig:
     def __init__(self, config: RigConfig):
         self.config = config
         self.mapping = JointMapping(config.mapping, config.gripper)
-        self.sim: SimulatedDevices | None = None
+        self.sim: SimulatedDevices | None = None  # the simulators, when they run in this process
+        self.sim_rig: SimRigConnection | None = None  # the sim-rig process, when they run in their own
+        self.follower_interface = config.follower.interface
+        self.follower_channel = config.follower.channel
         self.leader: LeaderDevice | None = None
         self.follower: FollowerDevice | None = None
         self.cameras: dict[str, Camera] = {}
         self.is_connected = False
 
     # ------------------------------------------------------------------ simulated devices
+    def _attach_sim_rig(self) -> tuple[str, dict]:
+        """The sim-rig process's devices: (leader port, camera sources); the follower's bus is set."""
+        from drivers.cameras.shared_memory import SharedMemoryFrameSource
+        from drivers.unix_can import INTERFACE_NAME, ensure_registered
+
+        self.sim_rig = connect_sim_rig(self.config)
+        publication = self.sim_rig.publication
+        if publication.can_interface == INTERFACE_NAME:
+            ensure_registered()
+        self.follower_interface, self.follower_channel = publication.can_interface, publication.can_channel
+        sources = {}
+        for cam in self.config.cameras:
+            endpoint = publication.camera(cam.name)
+            sources[cam.name] = SharedMemoryFrameSource(endpoint.shared_memory, cam.width, cam.height,
+                                                        camera_name=cam.name)
+        # The link to the pty vanishes with the sim-rig (as a by-id path with its device); where this
+        # process may not follow it (/proc restrictions) the pty itself is used.
+        port = publication.leader_port if os.path.exists(publication.leader_port) else publication.leader_tty
+        return port, sources
+
     def _start_simulation(self) -> dict:
         from sim_drivers.alicia_d import LeaderPose, SimAliciaD
         from sim_drivers.camera import SimCameraSource, SimScene
@@ -103,17 +131,20 @@ class Rig:
         """Connects every device; ``follower_only`` for replay, which needs no leader or camera."""
         cfg = self.config
         sources: dict = {}
+        leader_port = cfg.leader.port
         try:
-            if cfg.simulated:
+            if cfg.simulated and cfg.sim_rig.in_recording_process:
                 sources = self._start_simulation()
+                leader_port = self.sim.leader.port
+            elif cfg.simulated:
+                leader_port, sources = self._attach_sim_rig()
             if not follower_only:
-                leader_port = self.sim.leader.port if cfg.simulated else cfg.leader.port
                 self.leader = AliciaD(AliciaDConfig(port=leader_port, baudrate=cfg.leader.baudrate,
                                                     poll_hz=cfg.leader.poll_hz,
                                                     protocol=cfg.leader.protocol))
                 self.leader.connect()
             self.follower = Piper(PiperConfig(
-                interface=cfg.follower.interface, channel=cfg.follower.channel,
+                interface=self.follower_interface, channel=self.follower_channel,
                 speed_percent=cfg.follower.speed_percent, mit_mode=cfg.follower.mit_mode,
                 feedback_timeout_s=cfg.follower.feedback_timeout_s,
                 enable_timeout_s=cfg.follower.enable_timeout_s,
@@ -132,10 +163,16 @@ class Rig:
         except BaseException:
             self.disconnect()
             raise
+        # The synthetic operator's day starts once every device is up, so a slow connect
+        # (a loaded machine) does not eat into its first demonstration.
         if self.sim is not None:
-            # The synthetic operator's day starts once every device is up, so a slow connect
-            # (a loaded machine) does not eat into its first demonstration.
             self.sim.clock_start = time.monotonic()
+        if self.sim_rig is not None:
+            try:
+                self.sim_rig.restart_operator()
+            except BaseException:
+                self.disconnect()
+                raise
         self.is_connected = True
 
     def disconnect(self) -> None:
@@ -157,6 +194,13 @@ class Rig:
         if self.sim is not None:
             self.sim.stop()
             self.sim = None
+        if self.sim_rig is not None:
+            try:
+                self.sim_rig.close()
+            except Exception:  # noqa: BLE001
+                log.exception("stopping the simulated rig")
+            self.sim_rig = None
+        self.follower_interface, self.follower_channel = self.config.follower.interface, self.config.follower.channel
         self.is_connected = False
 
     def __enter__(self) -> "Rig":
@@ -181,6 +225,10 @@ class Rig:
             info = self.leader.info
             out["leader"] = {"serial": info.serial, "firmware": info.firmware, "protocol": info.protocol}
         if self.follower is not None:
-            out["follower"] = {"firmware": self.follower.firmware, "channel": self.config.follower.channel}
+            out["follower"] = {"firmware": self.follower.firmware, "interface": self.follower_interface,
+                               "channel": self.follower_channel}
         out["cameras"] = list(self.cameras)
+        if self.sim_rig is not None:
+            out["sim_rig"] = {"pid": self.sim_rig.pid, "runtime_dir": self.sim_rig.publication.runtime_dir,
+                              "started_here": self.sim_rig.started_here}
         return out
