@@ -23,69 +23,13 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(1, str(REPO / "tests"))  # synthetic_datasets: the source dataset, as the tests build it
 
-FPS = 30
-CAMERAS = ("front", "wrist")
-T0_NS = 1_700_000_000_000_000_000
-GRIPPER_STROKE_M = 0.07
+from synthetic_datasets import FPS, build_synthetic_source  # noqa: E402
 
-
-def synthetic_episode_frames(operator, episode_index: int, cameras: dict, kinematics, *, fps: int = FPS,
-                             task: str = "Pick up the red block and place it on the green target."):
-    """Frames of one episode as the recorder would add them: the operator's motion between its
-    start and stop presses, the follower exactly on the leader, both cameras rendered."""
-    from app.datasets.features import image_key
-
-    window = operator.episode_schedule(episode_index)
-    n = max(2, int(window.duration_s * fps))
-    for i in range(n):
-        sample = operator.sample(window.start_s + i / fps)
-        joints = np.asarray(sample.joints_rad, dtype=np.float64)
-        gripper_m = GRIPPER_STROKE_M * sample.gripper
-        state = np.append(joints, gripper_m).astype(np.float32)
-        tick_ns = T0_NS + int(round((window.start_s + i / fps) * 1e9))
-        frame = {
-            "observation.state": state,
-            "action": state.copy(),
-            "observation.ee_pos": kinematics.ee_positions(joints).astype(np.float32),
-            "capture_time_ns": np.array([tick_ns, tick_ns + 1_000_000] + [tick_ns + 2_000_000] * len(cameras),
-                                        dtype=np.int64),
-            "task": task,
-        }
-        for name, camera in cameras.items():
-            frame[image_key(name)] = camera.render(joints, gripper_m, frame_index=i)
-        yield frame
-
-
-def build_synthetic_source(root: Path, episodes: int, *, width: int = 640, height: int = 480,
-                           duration_scale: float = 0.3, seed: int = 0) -> Path:
-    """A raw dataset of `episodes` synthetic episodes at `root` (resumes a partial build)."""
-    from app.datasets.features import build_features
-    from app.datasets.layout import episode_count
-    from app.datasets.writer import EpisodeDatasetWriter
-    from isr.kinematics import PiperKinematics
-    from sim_drivers.camera import SimCameraSource
-    from sim_drivers.operator import SyntheticOperator
-
-    kinematics = PiperKinematics()
-    operator = SyntheticOperator(seed=seed, idle_s=1.0, duration_scale=duration_scale, kinematics=kinematics)
-    cameras = {name: SimCameraSource(name, lambda: (np.zeros(6), 0.0), width=width, height=height,
-                                     kinematics=kinematics) for name in CAMERAS}
-    writer = EpisodeDatasetWriter(root, fps=FPS, features=build_features(CAMERAS, height, width),
-                                  encoder_threads=1, crf=23)
-    while episode_count(root) < episodes:
-        index = writer.open()
-        try:
-            for frame in synthetic_episode_frames(operator, index, cameras, kinematics):
-                writer.add_frame(frame)
-            writer.save()
-        finally:
-            writer.close()
-    return root
 
 
 def run_resample(src: Path, dst: Path, workers: int) -> tuple[float, float, str]:

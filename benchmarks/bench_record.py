@@ -335,7 +335,7 @@ def _wait(predicate, timeout: float, what: str, interval: float = 0.01):
 
 def _start_rig_session(config, *, with_writers: bool):
     """A Session on the simulated rig, engaged (the follower tracks the moving leader)."""
-    from app.recording.session import Session, State
+    from app.recording.session import Session, SessionState
 
     session = Session(config)
     if with_writers:
@@ -346,7 +346,7 @@ def _start_rig_session(config, *, with_writers: bool):
     session.rig.leader.pop_right_presses = lambda: 0
     session.start_loop()
     session.command("engage")
-    _wait(lambda: session.state == State.TELEOP, 30, "the session to engage")
+    _wait(lambda: session.state == SessionState.TELEOP, 30, "the session to engage")
     _log(f"rig connected and engaged (writers: {with_writers})")
     return session
 
@@ -754,7 +754,7 @@ def run_lerobot(args, workdir: Path, results: list[dict]) -> None:
 
     from app.datasets.features import ROBOT_TYPE
 
-    config = sim_config(workdir / "lerobot-rig", operator_idle_s=args.operator_idle_s)
+    config = sim_config(workdir / "lerobot-rig", operator_idle_s=args.operator_idle_s, camera_size=(640, 480))
     sampler = RssSampler()
     sampler.start()
     session = None

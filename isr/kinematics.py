@@ -7,6 +7,7 @@ be fed in unchanged.
 
 from __future__ import annotations
 
+import importlib.resources
 import threading
 from pathlib import Path
 from typing import Literal
@@ -14,7 +15,8 @@ from typing import Literal
 import numpy as np
 import pinocchio as pin
 
-DEFAULT_URDF_PATH = Path(__file__).resolve().parents[1] / "config" / "piper_description.urdf"
+# Installed with the product as package data (config/ of the source tree, see pyproject.toml).
+DEFAULT_URDF_PATH = Path(str(importlib.resources.files("isr_teleop_config"))) / "piper_description.urdf"
 
 #: Tool-centre point of the official gripper: 145 mm along the flange z axis (the SDK TCP demo).
 DEFAULT_TCP_OFFSET_M = 0.145

@@ -24,13 +24,17 @@ _channels = itertools.count()
 
 
 def sim_config(root: Path, *, name: str = "ds", operator_idle_s: float = 1000.0, time_scale: float = 1.0,
-                **dataset_overrides):
+               camera_size: tuple[int, int] = (320, 240), **dataset_overrides):
     """The simulated rig on its own CAN channel and socket. A large ``operator_idle_s`` keeps
-    the synthetic operator at rest, so only the test's commands start and stop episodes."""
+    the synthetic operator at rest, so only the test's commands start and stop episodes. Cameras
+    are ``camera_size`` (width, height): smaller than the rig's, so rendering and encoding cost a
+    quarter as much (the frame stamps need at least 256 pixels of width)."""
     config = with_overrides(load_config(), root=root, name=name)
     channel = f"test-can-{os.getpid()}-{next(_channels)}"
+    width, height = camera_size
     return replace(
         config,
+        cameras=tuple(replace(c, width=width, height=height) for c in config.cameras),
         follower=replace(config.follower, channel=channel),
         operator=replace(config.operator, idle_s=operator_idle_s, time_scale=time_scale),
         daemon=replace(config.daemon, socket_path=root / f"ctl-{channel}.sock"),

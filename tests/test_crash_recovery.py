@@ -40,20 +40,16 @@ def test_sigkill_at_random_moments_loses_nothing_completed(tmp_path, seed):
         assert not any("Traceback" in line for line in run.lines), "".join(run.lines[-40:])
 
     # Start-up repairs the half-written episode and completes pending standardized copies;
-    # --episodes 0 exits as soon as that is done.
+    # --episodes 0 exits as soon as that is done. (Resuming a dataset is covered by the
+    # end-to-end recording tests.)
     final = DaemonRun(config_path, "--episodes", "0")
-    assert final.wait() == 0, "".join(final.lines[-40:])
+    assert final.wait(180) == 0, "".join(final.lines[-40:])
     raw, isr = load_lerobot(raw_dir), load_lerobot(isr_dir)
     assert raw.meta.total_episodes >= completed, "a completed episode was lost"
     assert isr.meta.total_episodes == raw.meta.total_episodes, "a standardized copy is missing"
     assert len(raw) == raw.meta.total_frames and len(isr) == isr.meta.total_frames
     last = raw[len(raw) - 1]
     assert int(last["episode_index"]) == raw.meta.total_episodes - 1
-    # Both datasets resume cleanly after the repair.
-    again = DaemonRun(config_path, "--episodes", "1")
-    assert again.wait(180) == 0, "".join(again.lines[-40:])
-    assert load_lerobot(raw_dir).meta.total_episodes == raw.meta.total_episodes + 1
-    assert load_lerobot(isr_dir).meta.total_episodes == raw.meta.total_episodes + 1
 
 
 @pytest.fixture()

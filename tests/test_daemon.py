@@ -76,7 +76,7 @@ def test_hostile_clients_do_not_disturb_a_recording(tmp_path):
     import socket
 
     config = sim_config(tmp_path)
-    daemon = Daemon(config)
+    daemon = Daemon(config, standardized_copies=False)  # nothing here looks at the copy
     daemon.server.max_pending_bytes = 256 * 1024  # the stuck reader is dropped within seconds
     thread = threading.Thread(target=daemon.run, daemon=True)
     thread.start()
@@ -144,7 +144,7 @@ def _send_quietly(sock, data: bytes) -> None:
 
 def test_estop_over_the_socket_is_sent_before_the_reply(tmp_path):
     config = sim_config(tmp_path)
-    daemon = Daemon(config)
+    daemon = Daemon(config, standardized_copies=False)  # nothing here looks at the copy
     thread = threading.Thread(target=daemon.run, daemon=True)
     thread.start()
     try:
@@ -170,7 +170,7 @@ def test_estop_over_the_socket_is_sent_before_the_reply(tmp_path):
 def test_sigterm_discards_when_configured(tmp_path):
     config = sim_config(tmp_path)
     config = replace(config, daemon=replace(config.daemon, on_sigterm="discard"))
-    daemon = Daemon(config)
+    daemon = Daemon(config, standardized_copies=False)  # nothing here looks at the copy
     thread = threading.Thread(target=daemon.run, daemon=True)
     thread.start()
     try:
@@ -183,3 +183,4 @@ def test_sigterm_discards_when_configured(tmp_path):
         thread.join(120)
     assert daemon.session.episodes[-1].state == "discarded"
     assert not (config.raw_dir / "meta" / "episodes").exists()
+

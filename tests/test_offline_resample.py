@@ -1,5 +1,6 @@
-"""`isr-teleop resample` on datasets recorded by the simulated rig (steady, hesitant and hurried
-operators) and on a foreign-looking dataset: the offline copy equals the recorder's on-line copy,
+"""`isr-teleop resample` on datasets shaped like the simulated rig's recordings (steady, hesitant and
+hurried operators) and on a foreign-looking dataset: the offline copy equals the one the recorder's
+copy worker writes,
 one worker equals several, a SIGKILLed run resumes to the same copy, and the errors are clear."""
 
 from __future__ import annotations
@@ -15,68 +16,31 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from recording_helpers import data_frame, load_lerobot, sim_config, video_stamps, wait_until
+from recording_helpers import data_frame, load_lerobot, video_stamps, wait_until
+from synthetic_datasets import default_offline_selector
 
 from app.config import load_config
 from app.datasets.features import JOINT_NAMES
 from app.datasets.layout import committed_episodes, read_info
 from app.datasets.writer import EpisodeDatasetWriter
 from app.frontends.cli import main
-from app.recording.session import Session
 from app.standardize.copy import read_isr_meta
 from app.standardize.errors import MissingFeatureError
 from app.standardize.resample import DestinationError, UnsupportedDatasetVersionError, resample_dataset, staging_root
 from app.standardize.sources import make_selector, resolve_position_source
 
 REPO = Path(__file__).resolve().parents[1]
-STYLES = ("steady", "hesitant", "hurried")
-_RECORDED: dict[str, Path] = {}
-
-
-def recorded_sim_dataset(tmp_path_factory) -> Path:
-    """Three episodes recorded by the synthetic operator on the simulated rig, cycling its styles;
-    the recorder's own standardized copy beside them. Recorded once per test session (shared with
-    test_report), at 3x time so an episode takes a few seconds. On a loaded machine the session may
-    abort an episode (late follower feedback); the operator then moves on to its next style, so the
-    recording is retried once to get steady, hesitant, hurried as episodes 0, 1, 2."""
-    if "root" not in _RECORDED:
-        for attempt in range(2):
-            root = tmp_path_factory.mktemp("sim_recording")
-            config = sim_config(root, operator_idle_s=1.0, time_scale=3.0)
-            session = Session(config)
-            try:
-                session.open()
-                session.start_loop()
-                session.command("engage")
-                wait_until(lambda: session.saved_count >= len(STYLES), 150, what="three operator-driven episodes")
-            finally:
-                session.close(save_in_progress=False, wait_for_copies=True)
-            # Episode record n (1-based) is the operator's n-th demonstration, style (n - 1) mod 3.
-            styles = [STYLES[(r.number - 1) % len(STYLES)] for r in session.episodes if r.state == "saved"]
-            _RECORDED.update(root=config.raw_dir.parent, styles=styles[:len(STYLES)])
-            if _RECORDED["styles"] == list(STYLES):
-                break
-    return _RECORDED["root"]
-
-
-def recorded_styles() -> list[str]:
-    """The operator style of each recorded episode (steady, hesitant, hurried unless a retry failed)."""
-    return _RECORDED["styles"]
 
 
 @pytest.fixture(scope="session")
-def sim_dataset(tmp_path_factory) -> Path:
-    return recorded_sim_dataset(tmp_path_factory)
-
-
-def default_selector(raw: Path, **overrides):
-    return make_selector(load_config().isr, resolve_position_source(read_info(raw)["features"]), **overrides)
+def sim_dataset(synthetic_recording) -> Path:
+    return synthetic_recording
 
 
 @pytest.fixture(scope="session")
 def parallel_copy(sim_dataset, tmp_path_factory) -> Path:
     dst = tmp_path_factory.mktemp("offline") / "parallel"
-    result = resample_dataset(sim_dataset / "raw", dst, default_selector(sim_dataset / "raw"), workers=2)
+    result = resample_dataset(sim_dataset / "raw", dst, default_offline_selector(sim_dataset / "raw"), workers=2)
     assert result.written == [0, 1, 2] and result.already_done == 0
     return dst
 
@@ -120,19 +84,19 @@ def test_parallel_copy_equals_the_recorders_online_copy(sim_dataset, parallel_co
     assert dataset.meta.total_episodes == 3 and len(dataset) == len(copy)
     assert dataset.meta.stats["index"]["max"][0] == len(copy) - 1
     last = dataset[len(dataset) - 1]
-    assert int(last["episode_index"]) == 2 and last["observation.images.wrist"].shape == (3, 480, 640)
+    assert int(last["episode_index"]) == 2 and last["observation.images.wrist"].shape == (3, 240, 320)
 
 
 def test_one_worker_writes_the_same_copy(sim_dataset, parallel_copy, tmp_path):
     dst = tmp_path / "sequential"
-    result = resample_dataset(sim_dataset / "raw", dst, default_selector(sim_dataset / "raw"), workers=1)
+    result = resample_dataset(sim_dataset / "raw", dst, default_offline_selector(sim_dataset / "raw"), workers=1)
     assert result.written == [0, 1, 2]
     assert source_indices(dst) == source_indices(parallel_copy)
     a, b = data_frame(dst), data_frame(parallel_copy)
     for key in ("index", "episode_index", "task_index", "frame_index"):
         assert np.array_equal(a[key].to_numpy(), b[key].to_numpy()), key
     # Nothing left to do: a second run writes nothing and changes nothing.
-    again = resample_dataset(sim_dataset / "raw", dst, default_selector(sim_dataset / "raw"), workers=2)
+    again = resample_dataset(sim_dataset / "raw", dst, default_offline_selector(sim_dataset / "raw"), workers=2)
     assert again.written == [] and again.already_done == 3
 
 
@@ -156,7 +120,7 @@ def test_killed_run_resumes_to_the_same_copy(sim_dataset, parallel_copy, tmp_pat
     assert 1 <= killed_at <= 3
 
     time.sleep(0.2)
-    result = resample_dataset(raw_dir, dst, default_selector(raw_dir), workers=2)
+    result = resample_dataset(raw_dir, dst, default_offline_selector(raw_dir), workers=1)
     assert result.already_done + len(result.written) == 3
     assert source_indices(dst) == source_indices(parallel_copy)
     assert sorted(data_frame(dst)["index"]) == list(range(sum(map(len, source_indices(dst).values()))))
@@ -274,7 +238,7 @@ def test_not_a_v3_dataset(sim_dataset, tmp_path, capsys):
     info = read_info(sim_dataset / "raw")
     (old / "meta" / "info.json").write_text(json.dumps(dict(info, codebase_version="v2.1")))
     with pytest.raises(UnsupportedDatasetVersionError, match="LeRobot v2.1 dataset; resample reads v3.0 only"):
-        resample_dataset(old, tmp_path / "dst", default_selector(sim_dataset / "raw"))
+        resample_dataset(old, tmp_path / "dst", default_offline_selector(sim_dataset / "raw"))
     code, err = _cli(capsys, tmp_path / "nothing", tmp_path / "dst")
     assert code == 1 and "is not a directory" in err
     code, err = _cli(capsys, sim_dataset, tmp_path / "dst")
@@ -292,10 +256,10 @@ def test_destination_holding_a_different_dataset(sim_dataset, foreign, parallel_
     # A raw dataset is not a standardized copy.
     shutil.copytree(raw_dir, tmp_path / "raw_copy")
     with pytest.raises(DestinationError, match=r"features not in the dataset: \['source_frame_index'\]"):
-        resample_dataset(raw_dir, tmp_path / "raw_copy", default_selector(raw_dir))
+        resample_dataset(raw_dir, tmp_path / "raw_copy", default_offline_selector(raw_dir))
     # The same source with other ISR settings would mix two standardizations.
     with pytest.raises(DestinationError, match="other settings \\(params differ"):
-        resample_dataset(raw_dir, parallel_copy, default_selector(raw_dir, lambda_acc=0.03))
+        resample_dataset(raw_dir, parallel_copy, default_offline_selector(raw_dir, lambda_acc=0.03))
     # Some unrelated directory.
     (tmp_path / "notes").mkdir()
     (tmp_path / "notes" / "todo.txt").write_text("x")

@@ -61,7 +61,7 @@ def test_record_save_discard_rerecord_resume(tmp_path):
     assert raw.meta.fps == isr.meta.fps == 30
     frame = raw[0]
     assert frame["observation.state"].shape == (7,) and frame["action"].shape == (7,)
-    assert frame["observation.images.front"].shape == (3, 480, 640)
+    assert frame["observation.images.front"].shape == (3, 240, 320)
     assert set(isr.meta.features) == set(raw.meta.features) | {"source_frame_index"}
 
     isr_meta = json.loads((config.isr_dir / "meta" / "isr.json").read_text())
@@ -118,16 +118,11 @@ def test_isr_copy_frames_come_from_their_source_frames(tmp_path):
 
 
 def test_resume_refuses_a_different_rig(tmp_path):
+    from synthetic_datasets import build_synthetic_source
+
     config = sim_config(tmp_path)
-    session = Session(config)
-    try:
-        _run(session)
-        session.command("start")
-        record_frames(session, 10)
-        session.command("save")
-        _saved(session, 1)
-    finally:
-        session.close(wait_for_copies=True)
+    width, height = config.cameras[0].width, config.cameras[0].height
+    build_synthetic_source(config.raw_dir, 1, width=width, height=height, duration_scale=0.05, preset="ultrafast")
     other = replace(config, fps=15, cameras=tuple(replace(c, fps=30) for c in config.cameras))
     with pytest.raises(DatasetMismatchError, match="fps: dataset has 30, writer uses 15"):
         Session(other).open_writers()

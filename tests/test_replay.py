@@ -7,27 +7,16 @@ import json
 
 import numpy as np
 import pytest
-from recording_helpers import sim_config, wait_until
+from recording_helpers import sim_config
 
 from app.recording.replay import ReplayError, load_plan, play, run_replay
 from app.recording.rig import Rig
-from app.recording.session import Session, SessionState
 
 
 @pytest.fixture(scope="module")
-def recorded(tmp_path_factory):
-    root = tmp_path_factory.mktemp("replay")
-    config = sim_config(root, operator_idle_s=1.0, time_scale=3.0)
-    session = Session(config)
-    try:
-        session.open()
-        session.start_loop()
-        session.command("engage")
-        wait_until(lambda: session.state == SessionState.TELEOP, 30, what="engaged")
-        wait_until(lambda: session.saved_count >= 1, 90, what="an operator-driven episode")
-    finally:
-        session.close(save_in_progress=False, wait_for_copies=True)
-    return config
+def recorded(synthetic_recording):
+    """The simulated rig's config pointed at a recording (raw and standardized copies) to replay."""
+    return sim_config(synthetic_recording.parent, name=synthetic_recording.name)
 
 
 def test_dry_run_checks_and_prints(recorded, capsys):

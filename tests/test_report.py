@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from test_offline_resample import STYLES, default_selector, recorded_sim_dataset, recorded_styles
+from synthetic_datasets import STYLES, default_offline_selector
 
 from app.frontends.cli import main
 from app.standardize.report import build_report, ks_distance, parse_operators
@@ -17,15 +17,15 @@ METHODS = ("isr_reference", "isr_constrained", "uniform", "equal_chord", "dougla
 
 
 @pytest.fixture(scope="session")
-def sim_dataset(tmp_path_factory):
-    return recorded_sim_dataset(tmp_path_factory)
+def sim_dataset(synthetic_recording):
+    return synthetic_recording
 
 
 @pytest.fixture(scope="module")
 def report(sim_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("report")
     # The recorder's dataset directory (holding raw/ and isr/) is accepted: the raw one is analysed.
-    return build_report(sim_dataset, out, default_selector(sim_dataset / "raw"), operators=STYLES)
+    return build_report(sim_dataset, out, default_offline_selector(sim_dataset / "raw"), operators=STYLES)
 
 
 def test_report_measures_every_method(report):
@@ -55,8 +55,7 @@ def test_report_compares_step_sizes_across_operators(report):
         assert spread[key]["operator_spread_cv"] >= 0 and 0 <= spread[key]["operator_max_ks"] <= 1
     # The hurried operator moves farther per recorded frame than the hesitant one (the styles differ).
     raw = spread["all_frames"]["operator_median_step_m"]
-    if recorded_styles() == list(STYLES):  # the labels are the styles the operator used
-        assert raw["hurried"] > raw["hesitant"]
+    assert raw["hurried"] > raw["hesitant"]
     text = report.markdown.read_text()
     for heading in ("## Per-method summary", "## Is the pacing alike across episodes and operators?",
                     "## Example episodes", "median step steady (mm)", "spread across operators"):

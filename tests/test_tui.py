@@ -25,9 +25,10 @@ from app.config import load_config
 from app.frontends.client import DaemonClient
 from app.frontends.control import send_command
 from app.frontends.tui.app import MainScreen, QuitDialog, StartupErrorScreen, TaskDialog, TeleopApp
-from app.frontends.tui.preview import build_preview, isr_params
+from app.frontends.tui.preview import build_preview
 from app.frontends.tui.widgets import EpisodeTable, IsrPreviewPanel, JointPanel, MessageLog, StateBanner
 from app.recording.snapshot import EpisodeView
+from app.standardize.signals import isr_params
 
 SIZE = (150, 46)
 

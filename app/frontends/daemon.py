@@ -38,11 +38,12 @@ def status_of(snapshot: Snapshot) -> dict:
 
 
 class Daemon:
-    def __init__(self, config: RigConfig, *, episodes: int | None = None, launched_by: str = "cli"):
+    def __init__(self, config: RigConfig, *, episodes: int | None = None, launched_by: str = "cli",
+                 standardized_copies: bool = True):
         self.config = config
         self.episodes = episodes
         self.launched_by = launched_by
-        self.session = Session(config)
+        self.session = Session(config, standardized_copies=standardized_copies)
         self.events = self.session.events
         self.server = ControlServer(config.daemon.socket_path, self)
         self.run_id = uuid.uuid4().hex

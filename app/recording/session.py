@@ -71,7 +71,10 @@ class EpisodeRecord:
 
 
 class Session:
-    def __init__(self, config: RigConfig, rig: Rig | None = None, *, clock=time.monotonic):
+    def __init__(self, config: RigConfig, rig: Rig | None = None, *, clock=time.monotonic,
+                 standardized_copies: bool = True):
+        """``standardized_copies=False`` records the raw dataset only (no copy worker is started),
+        for tests that check nothing of the standardized copy."""
         self.config = config
         self.rig = rig or Rig(config)
         self.clock = clock
@@ -105,6 +108,7 @@ class Session:
                                        width=config.cameras[0].width if config.cameras else 640)
         self.recorder: RecorderThread | None = None
         self.copier: StandardizedCopyWorker | None = None
+        self._standardized_copies = standardized_copies
         self._on_saved_callbacks: list = []
         self._pending_records: deque[EpisodeRecord] = deque()  # ended, outcome not yet known
         self._estop_requested = threading.Event()
@@ -165,6 +169,8 @@ class Session:
             vcodec=cfg.dataset.video_codec, encoder_threads=cfg.dataset.encoder_threads,
             crf=cfg.dataset.crf, preset=cfg.dataset.video_preset, on_outcome=self._outcomes.put)
         self.recorder.start()
+        if not self._standardized_copies:
+            return
         self.copier = StandardizedCopyWorker(
             cfg.raw_dir, cfg.isr_dir, cfg.isr, vcodec=cfg.dataset.video_codec,
             encoder_threads=cfg.dataset.encoder_threads, crf=cfg.dataset.crf,

@@ -96,14 +96,10 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
 
 def isr_selector(isr: ISRSettings, *, gripper_max_m: float):
     """The configured ISR run on a raw episode: EE positions, the gripper signal, capture times."""
-    import isr as isr_lib
     from app.standardize.selectors import default_isr_selector
+    from app.standardize.signals import isr_params, keyframes_mode
 
-    params = isr_lib.ISRParams(d_target=isr.d_target, lambda_vel=isr.lambda_vel, lambda_acc=isr.lambda_acc,
-                               gripper_threshold=isr.gripper_threshold,
-                               gripper_merge_gap=isr.gripper_merge_gap)
-    keyframes = None if isr.keyframes == "none" else isr.keyframes
-    return default_isr_selector(params, keyframes=keyframes, gripper_max_m=gripper_max_m,
+    return default_isr_selector(isr_params(isr), keyframes=keyframes_mode(isr.keyframes), gripper_max_m=gripper_max_m,
                                 use_capture_times=isr.use_capture_times)
 
 

@@ -17,15 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from app.config import ISRSettings
-from app.datasets.features import (
-    CAPTURE_TIME_KEY,
-    EE_POS_KEY,
-    GRIPPER_STATE_COLUMN,
-    SOURCE_FRAME_INDEX_KEY,
-    STATE_KEY,
-    TICK_TIME_COLUMN,
-)
+from app.datasets.features import EE_POS_KEY, GRIPPER_STATE_COLUMN, SOURCE_FRAME_INDEX_KEY, STATE_KEY
+from app.standardize.signals import episode_times, gripper_openness
 from isr.metrics import ResampleSummary, summarize
 from isr.params import ISRParams
 
@@ -58,13 +51,6 @@ class IsrPreview:
         return self.after.n_kept
 
 
-def isr_params(settings: ISRSettings) -> ISRParams:
-    """The ISR parameters the standardized copy was written with (as app.isr_worker builds them)."""
-    return ISRParams(d_target=settings.d_target, lambda_vel=settings.lambda_vel,
-                     lambda_acc=settings.lambda_acc, gripper_threshold=settings.gripper_threshold,
-                     gripper_merge_gap=settings.gripper_merge_gap)
-
-
 SPEED_WINDOW_S = 0.15  # a short moving mean: tick jitter makes frame-to-frame speeds noisy to look at
 
 
@@ -95,16 +81,6 @@ def build_preview(episode_index: int, positions, times_s, kept_indices, gripper,
                       meta=dict(meta or {}))
 
 
-def _capture_times_s(columns: dict, length: int, fps: int) -> np.ndarray:
-    """Tick times relative to the first frame; frame_index / fps if they are missing or not increasing
-    (the same fallback the ISR selector uses)."""
-    if CAPTURE_TIME_KEY in columns:
-        ticks = np.asarray(columns[CAPTURE_TIME_KEY])[:, TICK_TIME_COLUMN].astype(np.int64)
-        if ticks.size < 2 or np.all(np.diff(ticks) > 0):
-            return (ticks - ticks[0]).astype(np.float64) / 1e9
-    return np.arange(length, dtype=np.float64) / fps
-
-
 def params_from_meta(meta: dict) -> ISRParams:
     """The ISR parameters an episode's copy was written with (its entry of ``meta/isr.json``)."""
     stored = meta.get("params") or {}
@@ -121,9 +97,9 @@ def load_preview(raw_dir: str | Path, isr_dir: str | Path, episode_index: int, *
     raw = read_episode(raw_dir, episode_index)
     copy = read_episode(isr_dir, episode_index)
     positions = np.asarray(raw.columns[EE_POS_KEY], dtype=np.float64)
-    opening = np.asarray(raw.columns[STATE_KEY], dtype=np.float64)[:, GRIPPER_STATE_COLUMN]
-    gripper = np.clip(opening / gripper_max_m, 0.0, 1.0)
+    gripper = gripper_openness(raw.columns, STATE_KEY, GRIPPER_STATE_COLUMN, raw.length, gripper_max_m)
     kept = np.asarray(copy.columns[SOURCE_FRAME_INDEX_KEY]).reshape(-1)
     meta = read_isr_meta(isr_dir)["episodes"].get(str(episode_index), {})
-    return build_preview(episode_index, positions, _capture_times_s(raw.columns, raw.length, raw.fps), kept,
+    times_s, _source = episode_times(raw.columns, raw.length, raw.fps)
+    return build_preview(episode_index, positions, times_s, kept,
                          gripper, params=params_from_meta(meta), fps=raw.fps, meta=meta)
