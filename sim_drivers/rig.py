@@ -188,16 +188,18 @@ class SimulatedRig:
             for sig in (signal.SIGTERM, signal.SIGINT):
                 previous[sig] = signal.signal(sig, lambda s, _f: self.stop(signal.Signals(s).name))
         try:
-            publication = self.start()
-            if on_ready is not None:
-                on_ready(publication)
-            watcher = self._owner_watch()
-            while not self.stopped.wait(OWNER_POLL_S):
-                if watcher is not None and not watcher():
-                    self.stop(f"its owner (pid {self.owner_pid}) is gone")
-            return self.stop_reason
+            publication = self.start()  # undoes its own work if it fails (and never touches a busy directory)
+            try:
+                if on_ready is not None:
+                    on_ready(publication)
+                watcher = self._owner_watch()
+                while not self.stopped.wait(OWNER_POLL_S):
+                    if watcher is not None and not watcher():
+                        self.stop(f"its owner (pid {self.owner_pid}) is gone")
+                return self.stop_reason
+            finally:
+                self._teardown()
         finally:
-            self._teardown()
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
 

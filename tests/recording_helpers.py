@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.config import CONFIG_DIR, load_config, with_overrides
+from app.config import load_config, with_overrides
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -93,7 +93,7 @@ def video_stamps(dataset_dir: Path, episode_index: int, key: str) -> list[int]:
 def write_sim_config(path: Path, root: Path, channel: str) -> Path:
     """config/sim.toml on its own CAN channel, socket and sim-rig directory, datasets under
     ``root``/crash, the synthetic operator recording short episodes on its own (idle 1 s, 3x speed)."""
-    text = (CONFIG_DIR / "sim.toml").read_text()
+    text = (REPO / "config" / "sim.toml").read_text()  # this tree's, which its daemon (cwd REPO) runs with
     replacements = {
         r'^channel = .*$': f'channel = "{channel}"',
         r'^idle_s = .*$': "idle_s = 1.0",

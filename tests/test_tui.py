@@ -373,12 +373,14 @@ async def test_full_collection_on_the_simulated_rig(tmp_path, keys_without_idle_
             await pilot.press("space")
             await wait_for(pilot, lambda: snap().state == "recording" and snap().episodes[-1].frames >= 5,
                            "episode 4")
-            session.rig.sim.camera_sources["wrist"].close()
+            sim_rig = session.rig.sim_rig.client  # the simulated devices run in their own process
+            sim_rig.call("camera", name="wrist", action="unplug")
             await wait_for(pilot, lambda: snap().episodes[-1].state == "aborted", "the abort")
             alerts = screen.query_one("#alerts")
             await wait_for(pilot, lambda: any("camera wrist unplugged" in a for a in alerts.alerts), "the alert")
             await wait_for(pilot, lambda: any("camera 'wrist' is stale" in line
                                               for line in screen.query_one(MessageLog).lines), "the message")
+            sim_rig.call("camera", name="wrist", action="replug")  # plugged back in, then c reconnects it
             await pilot.press("c")
             await wait_for(pilot, lambda: any(r.name == "camera wrist" and r.status == "streaming"
                                               for r in snap().devices), "the camera")

@@ -91,6 +91,8 @@ def _cmd_tui(args) -> int:
 
 def _cmd_sim_rig(args) -> int:
     """The simulated devices in this process until stopped (record, tui and demo start it themselves)."""
+    from drivers.cameras import CameraError
+    from drivers.unix_can import UnixCanHubError
     from sim_drivers.rig import run_sim_rig
     from sim_drivers.rig_publication import SimRigError
     from sim_drivers.rig_spec import SimRigSpec, SimRigSpecError
@@ -107,7 +109,7 @@ def _cmd_sim_rig(args) -> int:
                 return 2
             spec = spec_for(config)
         return run_sim_rig(spec, owner_pid=args.owner_pid, announce=lambda text: print(text, flush=True))
-    except (SimRigError, SimRigSpecError, OSError) as exc:
+    except (SimRigError, SimRigSpecError, UnixCanHubError, CameraError, OSError) as exc:
         print(f"sim-rig error: {exc}", file=sys.stderr)
         return 1
 
