@@ -1,15 +1,21 @@
 """Driver timing on the simulated rig: leader poll, follower feedback and latency, cameras, thread CPU.
 
 Prints a Markdown report (command line, machine, one column per run).
-Usage:  .venv/bin/python benchmarks/bench_drivers.py [--seconds 20] [--isolated] [--seed 0] [--json out.json]
+Usage:  .venv/bin/python benchmarks/bench_drivers.py [--seconds 20] [--sim-rig own,in-process] [--isolated]
+            [--seed 0] [--json out.json]
 
-All devices run at once in one process, wired as `app.rig` wires the simulated rig: the real
-`AliciaD` polls `SimAliciaD` over its pty (pose from a seeded `SyntheticOperator`), the real `Piper`
-talks to `SimPiper` on a python-can virtual bus, and two `Camera`s read `SimCameraSource`s (front,
-wrist) rendering the simulated arm. A 30 Hz control tick does what the session's tick does to the
-drivers (leader latest + button presses, follower state + command, each camera's latest frame);
-with `sys.setswitchinterval` as the session sets it. `--isolated` then repeats the run with only
-the leader, only the follower, and only the cameras.
+All devices run at once, side by side in two placements of the simulators (`--sim-rig`):
+- **in-process** ("all devices"): everything in this process, wired as `[sim_rig] in_recording_process`
+  wires it: the real `AliciaD` polls `SimAliciaD` over its pty (pose from a seeded
+  `SyntheticOperator`), the real `Piper` talks to `SimPiper` on a python-can virtual bus, and two
+  `Camera`s read `SimCameraSource`s (front, wrist) rendering the simulated arm in their capture threads;
+- **own** ("all devices, sim-rig process"): the simulators in a sim-rig process (`isr-teleop sim-rig`,
+  same seed, pose and mapping), this process holding the drivers alone, as the recording process does:
+  `AliciaD` on the sim-rig's pty, `Piper` on its unix_can bus, the `Camera`s reading shared memory.
+A 30 Hz control tick does what the session's tick does to the drivers (leader latest + button
+presses, follower state + command, each camera's latest frame); with `sys.setswitchinterval` as the
+session sets it. `--isolated` then repeats the in-process run with only the leader, only the
+follower, and only the cameras.
 
 What is measured, over `--seconds` after `--warmup`:
 - leader: polls/s and accepted samples/s (target `--leader-hz`), timeouts and overruns, sample age
@@ -22,11 +28,13 @@ What is measured, over `--seconds` after `--warmup`:
   toward the target by more than `--motion-threshold-mdeg`, minus `last_command().t_monotonic` of
   the first command carrying the step; "observed" is when `wait_for_state` returned instead;
 - cameras: achieved fps, frames skipped by the source / overwritten unread, frame age at the tick,
-  render time per frame (wall and thread CPU; the render runs in the capture thread). Tick and
+  render time per frame (wall and thread CPU; in-process the render runs in the capture thread, in the
+  sim-rig process in its camera feed, which reports it). Tick and
   cameras both run at 30 Hz on their own deadlines, so the frame age mostly shows their phase;
 - CPU seconds per second of every thread, from /proc/self/task/<tid>/stat (utime + stime), each
-  thread attributed to the device whose start created it (other threads by name). SimPiper's stream thread also reports
-  its own time.thread_time, as a cross-check of the /proc figures (10 ms tick resolution).
+  thread attributed to the device whose start created it (other threads by name), and the sim-rig
+  process's total. SimPiper's stream thread also reports its own time.thread_time, as a cross-check of
+  the /proc figures (10 ms tick resolution).
 
 Deterministic inputs: the operator, the leader simulator and the step schedule are seeded by `--seed`.
 """
@@ -65,6 +73,9 @@ from sim_drivers.alicia_d import LeaderPose, SimAliciaD  # noqa: E402
 from sim_drivers.camera import SimCameraSource, SimScene  # noqa: E402
 from sim_drivers.operator import SyntheticOperator  # noqa: E402
 from sim_drivers.piper import SimPiper  # noqa: E402
+from sim_drivers.rig_spec import CameraSpec, OperatorSpec, SimRigSpec  # noqa: E402
+
+PLACEMENTS = ("own", "in-process")
 
 CAMERA_VIEWS = ("front", "wrist")
 # Feedback ID groups of the Piper (base IDs, feedback offset 0).
@@ -119,6 +130,25 @@ def other_native_threads(known: set[int]) -> dict[int, tuple[str, float]]:
                 if cpu is not None:
                     out[tid] = (label, cpu)
     return out
+
+
+def process_cpu_s(pid: int) -> float | None:
+    """utime + stime of another process (all its threads), in seconds."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = stat[stat.rindex(")") + 2:].split()
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK
+
+
+def _sim_piper_counters(snapshot: dict) -> dict:
+    """SimPiper's overruns and stream CPU, from this process or from the sim-rig's status."""
+    if "sim_piper" in snapshot:
+        stats = snapshot["sim_piper"]
+        return {"overruns": stats.overruns, "stream_cpu_s": stats.stream_cpu_s}
+    follower = snapshot["sim_rig"]["follower"]
+    return {"overruns": follower["overruns"], "stream_cpu_s": follower["stream_cpu_s"]}
 
 
 def host_cpu_s() -> tuple[float, float] | None:
@@ -220,9 +250,11 @@ class Run:
     """The devices of one run, the control tick and the step trials. `execute()` always shuts down."""
 
     def __init__(self, args: argparse.Namespace, name: str, *, leader: bool, follower: bool, cameras: bool,
-                 mapping: JointMapping) -> None:
+                 mapping: JointMapping, placement: str = "in-process") -> None:
         self.args = args
         self.name = name
+        self.placement = placement
+        self.sim_rig = None  # app.recording.sim_rig.SimRigConnection with placement "own"
         self.use_leader, self.use_follower, self.use_cameras = leader, follower, cameras
         self.mapping = mapping
         self.operator = SyntheticOperator(seed=args.seed)
@@ -266,7 +298,62 @@ class Run:
         sample = self.operator.sample(self._operator_time())
         return sample.joints_rad, self.mapping.follower_gripper(sample.gripper)
 
+    def _start_sim_rig(self, stack: contextlib.ExitStack) -> None:
+        """The simulators in a sim-rig process of their own, as the product runs them."""
+        import tempfile
+
+        from app.recording.sim_rig import start_sim_rig
+
+        args = self.args
+        runtime_dir = Path(tempfile.mkdtemp(prefix="isr-bench-drivers-"))
+        spec = SimRigSpec(
+            runtime_dir=runtime_dir,
+            cameras=tuple(CameraSpec(view, view, args.width, args.height, args.camera_fps) for view in CAMERA_VIEWS)
+            if self.use_cameras else (),
+            operator=OperatorSpec(seed=args.seed), leader_gain=tuple(self.mapping.gain),
+            leader_offset_rad=tuple(self.mapping.offset), follower_start_rad=tuple(self.home_q))
+        self.sim_rig = start_sim_rig(spec, timeout_s=60.0)
+        stack.callback(lambda: __import__("shutil").rmtree(runtime_dir, ignore_errors=True))
+        stack.callback(self.sim_rig.close)
+
+    def _start_devices_in_sim_rig(self, stack: contextlib.ExitStack) -> None:
+        from drivers.cameras.shared_memory import SharedMemoryFrameSource
+        from drivers.unix_can import ensure_registered
+
+        args = self.args
+        self._start_sim_rig(stack)
+        publication = self.sim_rig.publication
+        if self.use_leader:
+            leader = AliciaD(AliciaDConfig(port=publication.leader_port, poll_hz=args.leader_hz,
+                                           stats_window_s=max(args.seconds, 1.0)))
+            self.leader = leader
+            stack.callback(leader.disconnect)
+            self._register("drivers.alicia_d", spawned_threads(leader.connect), lambda t: "AliciaD poll")
+        if self.use_follower:
+            ensure_registered()
+            piper = Piper(PiperConfig(interface=publication.can_interface, channel=publication.can_channel))
+            self.listener = piper.listener = CountingPiperListener(piper)
+            self.piper = piper
+            stack.callback(piper.disconnect)
+            self._register("drivers.piper", spawned_threads(piper.connect), lambda t: "Piper CAN notifier")
+            piper.enable()
+        if self.use_cameras:
+            for view in CAMERA_VIEWS:
+                endpoint = publication.camera(view)
+                camera = Camera(CameraConfig(name=view, backend="sim", width=args.width, height=args.height,
+                                             fps=args.camera_fps),
+                                source=SharedMemoryFrameSource(endpoint.shared_memory, args.width, args.height,
+                                                               camera_name=view))
+                self.cameras[view] = camera
+                stack.callback(camera.disconnect)
+                self._register("drivers.cameras", spawned_threads(camera.connect),
+                               lambda t, view=view: f"Camera {view} capture (shared memory)")
+        self.sim_rig.restart_operator()
+
     def _start_devices(self, stack: contextlib.ExitStack) -> None:
+        if self.placement == "own":
+            self._start_devices_in_sim_rig(stack)
+            return
         args = self.args
         tag = f"{os.getpid()}-{self.name.replace(' ', '-')}"
         if self.use_follower:
@@ -445,6 +532,9 @@ class Run:
             snap["ids"] = self.listener.snapshot()
         if self.sim_piper is not None:
             snap["sim_piper"] = self.sim_piper.stats()
+        if self.sim_rig is not None:
+            snap["sim_rig"] = self.sim_rig.client.call("status")
+            snap["sim_rig_cpu"] = process_cpu_s(self.sim_rig.pid)
         snap["cameras"] = {view: camera.stats() for view, camera in self.cameras.items()}
         snap["renders"] = {view: len(source.renders) for view, source in self.sources.items()}
         return snap
@@ -481,7 +571,7 @@ class Run:
         args = self.args
         t0, t1 = self.t0, self.t1
         wall = t1 - t0
-        out: dict = {"name": self.name, "seconds": wall, "errors": list(self.tick.errors)}
+        out: dict = {"name": self.name, "placement": self.placement, "seconds": wall, "errors": list(self.tick.errors)}
         lateness = in_window(self.tick.lateness, t0, t1)
         out["tick"] = {"hz": len(lateness) / wall, "late_p50_ms": pct(lateness, 50) * 1e3,
                        "late_p99_ms": pct(lateness, 99) * 1e3}
@@ -517,7 +607,7 @@ class Run:
             latencies = [t["latency_s"] for t in self.trials]
             observed = [t["observed_s"] for t in self.trials]
             age = in_window(self.tick.follower_age, t0, t1)
-            sim_a, sim_b = start["sim_piper"], end["sim_piper"]
+            sim_a, sim_b = _sim_piper_counters(start), _sim_piper_counters(end)
             out["follower"] = {
                 "frames_hz": sum(per_id.values()),
                 "driver_frames_hz": (b.frames_received - a.frames_received) / wall,
@@ -537,24 +627,30 @@ class Run:
                 "observed_p50_ms": pct(observed, 50) * 1e3,
                 "observed_p99_ms": pct(observed, 99) * 1e3,
                 "observed_max_ms": (max(observed) if observed else math.nan) * 1e3,
-                "sim_overruns": sim_b.overruns - sim_a.overruns,
-                "sim_stream_cpu_per_s": (sim_b.stream_cpu_s - sim_a.stream_cpu_s) / wall,
+                "sim_overruns": sim_b["overruns"] - sim_a["overruns"],
+                "sim_stream_cpu_per_s": (sim_b["stream_cpu_s"] - sim_a["stream_cpu_s"]) / wall,
                 "trial_log": self.trials,
             }
         cams = {}
         for view, camera in self.cameras.items():
             a, b = start["cameras"][view], end["cameras"][view]
-            renders = self.sources[view].renders[start["renders"][view]:end["renders"][view]]
             age = in_window(self.tick.camera_age[view], t0, t1)
+            if view in self.sources:
+                renders = self.sources[view].renders[start["renders"][view]:end["renders"][view]]
+                render = {"render_p50_ms": pct([r[1] for r in renders], 50) * 1e3,
+                          "render_p99_ms": pct([r[1] for r in renders], 99) * 1e3,
+                          "render_cpu_ms": (float(np.mean([r[2] for r in renders])) if renders else math.nan) * 1e3}
+            else:  # rendered in the sim-rig process, which times its last renders itself
+                feed = end["sim_rig"]["cameras"][view]
+                render = {key: feed[key] if feed[key] is not None else math.nan
+                          for key in ("render_p50_ms", "render_p99_ms", "render_cpu_ms")}
             cams[view] = {
                 "fps": (b.frames - a.frames) / wall,
                 "skipped": b.skipped_by_source - a.skipped_by_source,
                 "overwritten": b.overwritten_unread - a.overwritten_unread,
                 "age_p50_ms": pct(age, 50) * 1e3,
                 "age_p99_ms": pct(age, 99) * 1e3,
-                "render_p50_ms": pct([r[1] for r in renders], 50) * 1e3,
-                "render_p99_ms": pct([r[1] for r in renders], 99) * 1e3,
-                "render_cpu_ms": (float(np.mean([r[2] for r in renders])) if renders else math.nan) * 1e3,
+                **render,
                 "last_error": b.last_error,
             }
         if cams:
@@ -576,8 +672,10 @@ class Run:
             busy = (end["host"][0] - start["host"][0]) / wall
             out["host"] = {"busy_cores": busy, "others_cores": busy - total,
                            "loadavg_end": os.getloadavg()[0] if hasattr(os, "getloadavg") else math.nan}
-        if self.sim_piper is not None:
+        if self.sim_piper is not None or (self.sim_rig is not None and "follower" in out):
             cpu["SimPiper stream (its thread_time)"] = out["follower"]["sim_stream_cpu_per_s"]
+        if self.sim_rig is not None and start["sim_rig_cpu"] is not None and end["sim_rig_cpu"] is not None:
+            cpu["sim-rig process"] = (end["sim_rig_cpu"] - start["sim_rig_cpu"]) / wall
         out["cpu"] = cpu
         out["owners"] = {label: owner for label, owner, _ in self.threads}
         return out
@@ -630,6 +728,7 @@ def timing_rows(args: argparse.Namespace) -> list[tuple[str, str, Callable[[dict
     group_target = {"0x2A1–0x2A8": 8 * fast_hz, "0x251–0x256": 6 * fast_hz, "0x261–0x266": 6 * slow_hz}
     rows: list[tuple[str, str, Callable[[dict], str]]] = [
         ("**Leader** (AliciaD ⇄ SimAliciaD pty)", "", lambda r: ""),
+        ("simulators", "", lambda r: "sim-rig process" if r.get("placement") == "own" else "in this process"),
         ("poll rate, polls/s", f"{args.leader_hz:g}", value("leader", "polls_hz")),
         ("accepted samples/s", f"{args.leader_hz:g}", value("leader", "samples_hz")),
         ("poll timeouts / overruns / rejected", "0 / 0 / 0",
@@ -642,7 +741,7 @@ def timing_rows(args: argparse.Namespace) -> list[tuple[str, str, Callable[[dict
          lambda r: " / ".join(_fmt(_get(r, "leader", k), 2) for k in ("probe_age_p50_ms", "probe_age_p99_ms", "probe_age_max_ms"))
          if _get(r, "leader", "probe_age_p50_ms") is not None else "—"),
         ("sample age p50 / p99, ms (at the control tick)", "", pair(("leader", "tick_age_p50_ms"), ("leader", "tick_age_p99_ms"), digits=2)),
-        ("**Follower** (Piper ⇄ SimPiper virtual CAN)", "", lambda r: ""),
+        ("**Follower** (Piper ⇄ SimPiper: virtual CAN in-process, unix_can across processes)", "", lambda r: ""),
         ("feedback frames/s, total", f"{sum(group_target.values()):g}", value("follower", "frames_hz")),
     ]
     for group, target in group_target.items():
@@ -700,6 +799,9 @@ CPU_ORDER = (
     ("SimPiper stream (its thread_time)", "SimPiper stream thread (time.thread_time)"),
     *((f"Camera {v} capture (+ sim render)", f"camera {v} capture thread (drivers.cameras + sim render)")
       for v in CAMERA_VIEWS),
+    *((f"Camera {v} capture (shared memory)", f"camera {v} capture thread (drivers.cameras, shared-memory source)")
+      for v in CAMERA_VIEWS),
+    ("sim-rig process", "sim-rig process, all its threads (leader, follower, bus, renders)"),
     ("control tick", "benchmark: 30 Hz control tick"),
     ("leader probe", "benchmark: leader age probe"),
     ("step trials", "benchmark: step trials"),
@@ -761,7 +863,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--seconds", type=float, default=20.0, help="measurement window of each run")
     parser.add_argument("--warmup", type=float, default=1.0, help="seconds after start-up before measuring")
-    parser.add_argument("--isolated", action="store_true", help="also run the leader, follower and cameras alone")
+    parser.add_argument("--isolated", action="store_true",
+                        help="also run the leader, follower and cameras alone (simulators in-process)")
+    parser.add_argument("--sim-rig", default=",".join(PLACEMENTS),
+                        help="where the simulators run for the all-devices run, each its own column: own (a sim-rig "
+                             "process) and/or in-process")
     parser.add_argument("--seed", type=int, default=0, help="operator, leader simulator and step schedule")
     parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="rig config for the joint mapping")
     parser.add_argument("--fps", type=float, default=30.0, help="control tick rate")
@@ -783,6 +889,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         parser.error("--seconds, --fps and --leader-hz must be > 0; --warmup and --trials >= 0")
     if not 0 < args.step_rad <= 0.1:
         parser.error("--step-rad must be in (0, 0.1] rad (steps stay inside the joint limits around home)")
+    args.sim_rig = [v.strip() for v in args.sim_rig.split(",") if v.strip()]
+    if not args.sim_rig or any(v not in PLACEMENTS for v in args.sim_rig):
+        parser.error(f"--sim-rig: a comma-separated subset of {', '.join(PLACEMENTS)}")
     return args
 
 
@@ -795,7 +904,9 @@ def main(argv: list[str] | None = None) -> int:
     config = load_config(args.config)
     mapping = JointMapping(config.mapping, config.gripper)
     machine = machine_info()
-    plans = [("all devices", dict(leader=True, follower=True, cameras=True))]
+    every = dict(leader=True, follower=True, cameras=True)
+    plans = [(name, dict(every, placement=placement)) for placement, name in
+             (("in-process", "all devices"), ("own", "all devices, sim-rig process")) if placement in args.sim_rig]
     if args.isolated:
         plans += [("leader alone", dict(leader=True, follower=False, cameras=False)),
                   ("follower alone", dict(leader=False, follower=True, cameras=False)),

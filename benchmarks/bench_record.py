@@ -2,14 +2,22 @@
 
 Prints a Markdown report (command line, machine, one column per run and episode length).
 Usage:  .venv/bin/python benchmarks/bench_record.py [--durations 30,120,300 | --quick] [--frontends headless,tui]
-            [--estop-trials 20] [--session-s 600] [--json out.json]
+            [--sim-rig own,in-process] [--runs RUN,...] [--estop-trials 20] [--session-s 600] [--json out.json]
 
 Setup: the simulated rig of `config/sim.toml` (two 640x480 cameras at 30 Hz, the Alicia-D leader on a
-pty, the Piper on a python-can virtual bus). The synthetic operator keeps moving the arm (so the
-cameras see motion, as in a demonstration), but its button presses are ignored: the benchmark starts
-and saves every episode itself, at exactly the requested length. Each write path runs in its own
-worker process, so memory and CPU figures are not mixed, and records one unreported warm-up episode
-first (first-use costs such as creating the dataset are not what a long session pays per episode).
+pty, the Piper on a CAN bus). The synthetic operator keeps moving the arm (so the cameras see motion,
+as in a demonstration), but its button presses are ignored (`[operator] press_buttons = false`): the
+benchmark starts and saves every episode itself, at exactly the requested length. Each write path runs
+in its own worker process, so memory and CPU figures are not mixed, and records one unreported warm-up
+episode first (first-use costs such as creating the dataset are not what a long session pays per
+episode).
+
+Where the simulated devices run (`--sim-rig`, each its own run, side by side): **own** — in the
+sim-rig process (`isr-teleop sim-rig`, as the product runs them), so the recording process carries
+the drivers alone, as on the real rig: the leader on a pty, the follower on a unix_can bus, the
+cameras read from shared memory; **in-process** — inside the recording process (`[sim_rig]
+in_recording_process = true`: renderers in the camera threads, a python-can virtual bus), as before
+the sim-rig process existed.
 
 Write paths:
 - **isr-teleop**, as labs run it: the recording daemon (`isr-teleop record --headless`) in its own
@@ -80,10 +88,31 @@ CLK_TCK = os.sysconf("SC_CLK_TCK")
 PAGE_KB = os.sysconf("SC_PAGE_SIZE") // 1024
 MODES = ("isr-teleop", "lerobot")
 FRONTENDS = ("headless", "tui")
-# One run per write path and front end, each in its own worker process (and its own daemon).
-RUNS = ("isr-teleop:headless", "isr-teleop:tui", "lerobot")
-RUN_TITLES = {"isr-teleop:headless": "isr-teleop headless", "isr-teleop:tui": "isr-teleop + TUI",
-              "lerobot": "LeRobot default", "session": "operator session + TUI"}
+# Where the simulated devices run: the sim-rig process, or inside the recording process.
+PLACEMENTS = ("own", "in-process")
+PLACEMENT_TITLES = {"own": "sim-rig process", "in-process": "sims in-process"}
+# One run per write path, front end and placement ("isr-teleop:headless@own"), each in its own worker
+# process (and its own daemon).
+BASE_RUNS = ("isr-teleop:headless", "isr-teleop:tui", "lerobot")
+RUNS = tuple(f"{base}@{placement}" for placement in PLACEMENTS for base in BASE_RUNS)
+BASE_TITLES = {"isr-teleop:headless": "isr-teleop headless", "isr-teleop:tui": "isr-teleop + TUI",
+               "lerobot": "LeRobot default", "session": "operator session + TUI"}
+
+
+def split_run(run: str) -> tuple[str, str]:
+    """("isr-teleop:headless", "own") of "isr-teleop:headless@own" (placement "own" when unnamed)."""
+    base, _, placement = run.partition("@")
+    return base, placement or "own"
+
+
+def run_title(run: str) -> str:
+    base, placement = split_run(run)
+    return f"{BASE_TITLES.get(base, base)} · {PLACEMENT_TITLES.get(placement, placement)}"
+
+
+def short_runtime_dir() -> Path:
+    """A sim-rig runtime directory short enough for its Unix sockets (the work directory may be deep)."""
+    return Path(tempfile.mkdtemp(prefix="isr-bench-sim-"))
 TARGET_MAX_MS = 25.0
 TARGET_ESTOP_P99_MS = 20.0
 RSS_SAMPLE_S = 0.5
@@ -158,6 +187,28 @@ def descendants(pid: int | None = None) -> list[int]:
                     out.append(kid)
                     stack.append(kid)
     return out
+
+
+def direct_children(pid: int) -> list[int]:
+    """Live child processes of ``pid`` (not their children)."""
+    out: list[int] = []
+    try:
+        tasks = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for tid in tasks:
+        try:
+            out += [int(kid) for kid in Path(f"/proc/{pid}/task/{tid}/children").read_text().split()]
+        except OSError:
+            continue
+    return out
+
+
+def _cmdline(pid: int) -> bytes:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return b""
 
 
 def host_busy_s() -> float | None:
@@ -459,15 +510,18 @@ class ProcessCpu:
 
 
 def _sim_config_text(workdir: Path, *, name: str, socket_path: Path, channel: str, idle_s: float,
-                     press_buttons: bool) -> str:
-    """config/sim.toml for one benchmark daemon: its own CAN channel, socket and dataset root."""
+                     press_buttons: bool, placement: str = "own", runtime_dir: Path | None = None) -> str:
+    """config/sim.toml for one benchmark daemon: its own CAN channel, socket, sim-rig directory and
+    dataset root, the simulators where ``placement`` says."""
     import re
 
     text = (REPO / "config" / "sim.toml").read_text()
     values = {("follower", "channel"): f'"{channel}"', ("dataset", "root"): f'"{workdir}"',
               ("dataset", "name"): f'"{name}"', ("daemon", "socket_path"): f'"{socket_path}"',
               ("operator", "idle_s"): repr(float(idle_s)),
-              ("operator", "press_buttons"): "true" if press_buttons else "false"}
+              ("operator", "press_buttons"): "true" if press_buttons else "false",
+              ("sim_rig", "in_recording_process"): "true" if placement == "in-process" else "false",
+              ("sim_rig", "runtime_dir"): f'"{runtime_dir or short_runtime_dir()}"'}
     lines = text.splitlines()
     section = ""
     for i, line in enumerate(lines):
@@ -487,17 +541,21 @@ class DaemonUnderTest:
     """`isr-teleop record --headless` as a lab runs it, optionally with the TUI attached in a terminal,
     and the benchmark's own client on the same socket (polling at 2 Hz, as a light ctl would)."""
 
-    def __init__(self, workdir: Path, *, frontend: str, idle_s: float, press_buttons: bool):
+    def __init__(self, workdir: Path, *, frontend: str, idle_s: float, press_buttons: bool, placement: str = "own"):
         from app.frontends.client import DaemonClient
         from app.frontends.daemon_process import DaemonProcess, daemon_command
 
         workdir.mkdir(parents=True, exist_ok=True)
         # Unix socket paths are limited to 107 bytes; the work directory may be deep.
         self.socket_path = Path(tempfile.mkdtemp(prefix="isr-bench-")) / "daemon.sock"
+        self.placement = placement
+        self.workdir = workdir
+        self.runtime_dir = short_runtime_dir()
         config_path = workdir / "rig.toml"
         config_path.write_text(_sim_config_text(workdir / "data", name="bench", socket_path=self.socket_path,
                                                 channel=f"bench-can-{os.getpid()}", idle_s=idle_s,
-                                                press_buttons=press_buttons))
+                                                press_buttons=press_buttons, placement=placement,
+                                                runtime_dir=self.runtime_dir))
         self.raw_dir = workdir / "data" / "bench" / "raw"
         self.daemon = DaemonProcess(daemon_command(config_path=config_path, root=workdir / "data", name="bench",
                                                    socket_path=self.socket_path),
@@ -515,8 +573,8 @@ class DaemonUnderTest:
                                         str(self.socket_path)], cwd=REPO)
             _wait(lambda: self.client.request("hello")["clients"] >= 2, 60, "the TUI to attach")
             time.sleep(2.0)  # its first full draw
-        _log(f"daemon pid {self.daemon.pid} engaged; front end: {frontend}; scheduling: "
-             f"{self.client.request('hello')['scheduling']['summary']}")
+        _log(f"daemon pid {self.daemon.pid} engaged; front end: {frontend}; simulators: "
+             f"{PLACEMENT_TITLES[placement]}; scheduling: {self.client.request('hello')['scheduling']['summary']}")
 
     def cpu_meter(self) -> "ProcessCpu":
         threads = self.client.request("hello")["threads"]
@@ -524,8 +582,10 @@ class DaemonUnderTest:
 
     def pids(self) -> dict[str, int | None]:
         daemon_pid = self.daemon.pid
-        workers = [pid for pid in descendants(daemon_pid)]
-        return {"daemon": daemon_pid, "copy worker": workers[0] if workers else None,
+        children = direct_children(daemon_pid)
+        sim_rig = next((pid for pid in children if b"sim-rig" in _cmdline(pid)), None)
+        workers = [pid for pid in children if pid != sim_rig]
+        return {"daemon": daemon_pid, "copy worker": workers[0] if workers else None, "sim-rig": sim_rig,
                 "tui": self.tui.proc.pid if self.tui is not None else None}
 
     def status(self) -> dict:
@@ -577,13 +637,18 @@ class DaemonUnderTest:
             self.client.close()
             if self.tui is not None:
                 self.tui.kill_with_its_terminal()
+            import shutil
+
+            with contextlib.suppress(OSError):  # the sim-rig's log beside the daemon's
+                shutil.copy(self.runtime_dir / "sim-rig.log", self.workdir / "sim-rig.log")
+            shutil.rmtree(self.runtime_dir, ignore_errors=True)
 
 
 def run_isr_teleop(args, workdir: Path, results: list[dict]) -> None:
     """The product's write path as labs run it: the daemon process, headless or with the TUI."""
     frontend = args.frontend
     rig = DaemonUnderTest(workdir / f"isr-teleop-{frontend}", frontend=frontend, idle_s=args.operator_idle_s,
-                          press_buttons=False)
+                          press_buttons=False, placement=args.placement)
     sampler = RssSampler(pid=rig.daemon.pid)
     sampler.start()
     try:
@@ -661,7 +726,8 @@ def _cores(cpu: dict) -> dict:
 def run_operator_session(args, workdir: Path, results: list[dict]) -> None:
     """The synthetic operator records on its own for --session-s with the TUI attached, as an
     operator's session would go: every episode it saves or that is aborted is reported."""
-    rig = DaemonUnderTest(workdir / "session", frontend="tui", idle_s=4.0, press_buttons=True)
+    rig = DaemonUnderTest(workdir / "session", frontend="tui", idle_s=4.0, press_buttons=True,
+                          placement=args.placement)
     try:
         cpu = rig.cpu_meter()
         deadline = time.monotonic() + args.session_s
@@ -754,7 +820,12 @@ def run_lerobot(args, workdir: Path, results: list[dict]) -> None:
 
     from app.datasets.features import ROBOT_TYPE
 
+    from dataclasses import replace
+
     config = sim_config(workdir / "lerobot-rig", operator_idle_s=args.operator_idle_s, camera_size=(640, 480))
+    config = replace(config, operator=replace(config.operator, press_buttons=False),
+                     sim_rig=replace(config.sim_rig, in_recording_process=args.placement == "in-process",
+                                     runtime_dir=short_runtime_dir()))
     sampler = RssSampler()
     sampler.start()
     session = None
@@ -837,11 +908,12 @@ def worker_main(args) -> int:
     workdir = Path(args.workdir)
     out = {"mode": args.worker, "episodes": [], "error": None}
     try:
-        if args.worker.startswith("isr-teleop:"):
-            args.frontend = args.worker.split(":", 1)[1]
+        base, args.placement = split_run(args.worker)
+        if base.startswith("isr-teleop:"):
+            args.frontend = base.split(":", 1)[1]
             runner = run_isr_teleop
         else:
-            runner = {"lerobot": run_lerobot, "session": run_operator_session}[args.worker]
+            runner = {"lerobot": run_lerobot, "session": run_operator_session}[base]
         runner(args, workdir, out["episodes"])  # episodes done so far are reported even after a failure
     except KeyboardInterrupt:
         out["error"] = "interrupted"
@@ -897,13 +969,12 @@ def rss_flat(episodes: list[dict]) -> tuple[bool | None, str]:
 def table(durations: list[float], runs: dict[str, dict]) -> str:
     columns = []  # (run, episode dict or None)
     for d in durations:
-        for mode in RUNS:
-            run = runs.get(mode)
-            if run is None:
+        for mode, run in runs.items():
+            if split_run(mode)[0] == "session":
                 continue
             episode = next((e for e in run["episodes"] if e["duration_s"] == d), None)
             columns.append((mode, d, episode))
-    header = "| metric | target | " + " | ".join(f"{RUN_TITLES[m]} {d:g} s" for m, d, _ in columns) + " |"
+    header = "| metric | target | " + " | ".join(f"{run_title(m)} {d:g} s" for m, d, _ in columns) + " |"
     lines = [header, "|" + "---|" * (2 + len(columns))]
 
     def row(label: str, target: str, cell):
@@ -946,6 +1017,12 @@ def table(durations: list[float], runs: dict[str, dict]) -> str:
     # The session aborts an episode when the follower's feedback is older than its timeout; the
     # LeRobot loop records on, so this row shows what the same starvation did there.
     row("follower feedback age at the tick p99 / max (ms)", "< 100 (session aborts beyond)", follower_age)
+
+    def leader_age(m, e):
+        age = (e.get("timing") or {}).get("leader_age") or {}
+        return f"{_fmt(age.get('p99_ms'), 1)} / {_fmt(age.get('max_ms'), 1)}"
+
+    row("leader sample age at the tick p99 / max (ms)", "< 100 (the follower holds beyond)", leader_age)
     row("overruns per minute", "", lambda m, e: f"{_fmt(e['overruns_per_min'], 1)} ({_fmt(e['overruns'])})")
 
     row("camera frames skipped (timing)", "0", lambda m, e: _per_camera(e["camera_skipped_frames"])
@@ -987,7 +1064,7 @@ def table(durations: list[float], runs: dict[str, dict]) -> str:
         cpu = e.get("process_cpu")
         if not cpu:
             return "—"
-        top = sorted(cpu["threads"].items(), key=lambda kv: -kv[1])[:6]
+        top = sorted(cpu["threads"].items(), key=lambda kv: -kv[1])[:8]
         return ", ".join(f"{k} {v:.2f}" for k, v in top)
 
     row("CPU per process while recording (cores)", "", per_process)
@@ -1002,12 +1079,12 @@ def table(durations: list[float], runs: dict[str, dict]) -> str:
     row("peak RSS + children's private memory, recording + save (MB)", "", lambda m, e: _fmt(
         e["rss"].get("peak_with_children_mb"), 0))
     flat_cells = []
-    for mode in RUNS:
-        episodes = [e for e in (runs.get(mode) or {}).get("episodes", []) if "rss" in e or e.get("failed")]
-        if episodes:
+    for mode, run in runs.items():
+        episodes = [e for e in run.get("episodes", []) if "rss" in e or e.get("failed")]
+        if episodes and split_run(mode)[0] != "session":
             ok, why = rss_flat(episodes)
             verdict = "unknown" if ok is None else ("flat" if ok else "NOT flat")
-            flat_cells.append(f"{RUN_TITLES[mode]}: {verdict}{_mark(ok)} ({why})")
+            flat_cells.append(f"{run_title(mode)}: {verdict}{_mark(ok)} ({why})")
     return "\n".join(lines) + "\n\nRSS flat in episode length (target): " + "; ".join(flat_cells)
 
 
@@ -1033,7 +1110,10 @@ def report(args, machine: dict, load_start, load_end, runs: dict, command: str) 
     out.append("")
     out.append(f"Rig: simulated (config/sim.toml), 2 cameras 640×480 at 30 Hz, "
                f"operator moving (idle {args.operator_idle_s:g} s between its demonstrations, its button presses "
-               f"ignored); {args.warmup_s:g} s warm-up episode per run not reported. isr-teleop: the daemon "
+               f"ignored); {args.warmup_s:g} s warm-up episode per run not reported. Simulated devices: "
+               "'sim-rig process' = in `isr-teleop sim-rig` (the recording process holds the drivers alone: pty, "
+               "unix_can bus, shared-memory cameras), 'sims in-process' = inside the recording process (renderers "
+               "in its camera threads, a python-can virtual bus). isr-teleop: the daemon "
                "process (headless, or with the TUI attached in a terminal), h264 streaming encode in its writer "
                "thread, ISR copy in a nice-10 child process; LeRobot default: PNG per frame (8 image-writer "
                "threads), libsvtav1 encode in save_episode().")
@@ -1048,25 +1128,25 @@ def report(args, machine: dict, load_start, load_end, runs: dict, command: str) 
         out += ["", "E-stop latency: key press in the TUI (or `ctl estop` headless) → the stop frame on the bus, "
                     "from the daemon's own timestamp (CLOCK_MONOTONIC is shared across processes); the arm is "
                     "reset and engaged again between trials.", "", estops]
-    if "session" in runs:
-        out += ["", session_table(runs["session"], args)]
+    for mode, run in runs.items():
+        if split_run(mode)[0] == "session":
+            out += ["", session_table(run, args)]
     for mode, run in runs.items():
         if run.get("error"):
             out.append("")
-            out.append(f"**{RUN_TITLES.get(mode, mode)} failed:** {run['error']}")
+            out.append(f"**{run_title(mode)} failed:** {run['error']}")
     return "\n".join(out)
 
 
 def estop_table(runs: dict) -> str:
     lines = []
-    for mode in RUNS:
-        trials = next((e["estop_latency_ms"] for e in (runs.get(mode) or {}).get("episodes", [])
-                       if "estop_latency_ms" in e), None)
+    for mode, run in runs.items():
+        trials = next((e["estop_latency_ms"] for e in run.get("episodes", []) if "estop_latency_ms" in e), None)
         if not trials:
             continue
         values = np.asarray(trials)
         p99 = float(np.percentile(values, 99))
-        lines.append(f"| {RUN_TITLES[mode]} | {len(values)} | {np.percentile(values, 50):.2f} | {p99:.2f}"
+        lines.append(f"| {run_title(mode)} | {len(values)} | {np.percentile(values, 50):.2f} | {p99:.2f}"
                      f"{_mark(p99 < TARGET_ESTOP_P99_MS)} | {values.max():.2f} |")
     if not lines:
         return ""
@@ -1134,6 +1214,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--frontends", default=",".join(FRONTENDS),
                    help="isr-teleop's front ends, each its own daemon run: headless (ctl only) and/or tui "
                         "(the TUI attached in a terminal); default both")
+    p.add_argument("--sim-rig", default=",".join(PLACEMENTS),
+                   help="where the simulated devices run, each its own run: own (the sim-rig process, as the "
+                        "product runs them) and/or in-process (inside the recording process); default both")
+    p.add_argument("--runs", default=None,
+                   help="exactly these runs, comma-separated, instead of --modes x --frontends x --sim-rig, e.g. "
+                        "isr-teleop:headless@own,isr-teleop:tui@in-process,lerobot@own")
     p.add_argument("--estop-trials", type=int, default=20,
                    help="e-stops per isr-teleop run after its episodes, key/ctl -> frame on the bus (default 20)")
     p.add_argument("--session-s", type=float, default=0.0,
@@ -1169,10 +1255,20 @@ def parse_args(argv=None) -> argparse.Namespace:
     bad = [f for f in args.frontends if f not in FRONTENDS]
     if bad:
         p.error(f"unknown front end(s) {bad}; choose from {FRONTENDS}")
-    args.runs = [run for run in RUNS if run.split(":")[0] in args.modes
-                 and (":" not in run or run.split(":")[1] in args.frontends)]
+    args.sim_rig = [v.strip() for v in args.sim_rig.split(",") if v.strip()]
+    bad = [v for v in args.sim_rig if v not in PLACEMENTS]
+    if bad or not args.sim_rig:
+        p.error(f"unknown --sim-rig placement(s) {bad}; choose from {PLACEMENTS}")
+    if args.runs is not None:
+        args.runs = [r.strip() for r in args.runs.split(",") if r.strip()]
+        bad = [r for r in args.runs if r not in RUNS]
+        if bad:
+            p.error(f"unknown run(s) {bad}; choose from {', '.join(RUNS)}")
+    else:
+        args.runs = [f"{base}@{placement}" for placement in args.sim_rig for base in BASE_RUNS
+                     if base.split(":")[0] in args.modes and (":" not in base or base.split(":")[1] in args.frontends)]
     if args.session_s > 0:
-        args.runs.append("session")
+        args.runs.append(f"session@{args.sim_rig[0]}")
     return args
 
 
@@ -1191,7 +1287,7 @@ def run_workers(args, workdir: Path) -> tuple[dict[str, dict], bool]:
     interrupted = False
     try:
         for mode in args.runs:
-            directory = workdir / mode.replace(":", "-")
+            directory = workdir / mode.replace(":", "-").replace("@", "-")
             directory.mkdir(parents=True, exist_ok=True)
             _log(f"{mode}: starting worker (episodes {', '.join(f'{d:g}' for d in args.durations)} s)")
             procs[mode] = subprocess.Popen(
@@ -1217,7 +1313,7 @@ def run_workers(args, workdir: Path) -> tuple[dict[str, dict], bool]:
     runs = {}
     for mode, proc in procs.items():
         try:
-            runs[mode] = json.loads((workdir / mode.replace(":", "-") / "result.json").read_text())
+            runs[mode] = json.loads((workdir / mode.replace(":", "-").replace("@", "-") / "result.json").read_text())
         except (OSError, ValueError):
             runs[mode] = {"mode": mode, "episodes": [],
                           "error": f"worker exited with code {proc.returncode} and no results"}

@@ -152,6 +152,10 @@ class SimAliciaD:
     def __exit__(self, *exc_info: object) -> None:
         self.stop()
 
+    def io_thread_ids(self) -> dict[str, int]:
+        thread = self._thread
+        return {"sim-alicia-d": thread.native_id} if thread is not None and thread.native_id else {}
+
     @property
     def slave_fd(self) -> int | None:
         """The simulator's own descriptor of the pty slave (open while it runs)."""

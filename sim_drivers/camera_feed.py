@@ -22,12 +22,26 @@ from sim_drivers.camera import SimCameraSource, SimScene
 _RENDER_WINDOW = 600  # renders whose durations the stats keep (20 s at 30 fps)
 
 
+class _TimedSource(SimCameraSource):
+    """Times each render (wall and thread CPU): what a frame costs, without the wait for its deadline."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.renders: collections.deque[tuple[float, float]] = collections.deque(maxlen=_RENDER_WINDOW)
+
+    def render(self, *args, **kwargs) -> np.ndarray:
+        wall0, cpu0 = time.perf_counter(), time.thread_time()
+        image = super().render(*args, **kwargs)
+        self.renders.append((time.perf_counter() - wall0, time.thread_time() - cpu0))
+        return image
+
+
 class CameraFeed:
     def __init__(self, name: str, view: str, pose_source: Callable[[], tuple[np.ndarray, float]], scene: SimScene,
                  *, shared_memory_name: str, width: int = 640, height: int = 480, fps: float = 30.0) -> None:
         self.name = name
-        self.source = SimCameraSource(view=view, pose_source=pose_source, scene=scene, width=width, height=height,
-                                      fps=fps)
+        self.source = _TimedSource(view=view, pose_source=pose_source, scene=scene, width=width, height=height,
+                                   fps=fps)
         self.writer = SharedMemoryFrameWriter(shared_memory_name, width, height, fps)
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -36,7 +50,6 @@ class CameraFeed:
         self._stalled_until = 0.0
         self._thread: threading.Thread | None = None
         self._epoch = 0.0
-        self._renders: collections.deque[tuple[float, float]] = collections.deque(maxlen=_RENDER_WINDOW)
         self.frames_dropped_stalled = 0
 
     @property
@@ -88,11 +101,9 @@ class CameraFeed:
             if not self._plugged.is_set():
                 self._plugged.wait()
                 continue
-            wall0, cpu0 = time.perf_counter(), time.thread_time()
             frame = self.source.read_frame()
             if frame is None:
                 continue  # closed by stop() or by an unplug
-            render = (time.perf_counter() - wall0, time.thread_time() - cpu0)
             with self._lock:
                 if not self._plugged.is_set():
                     continue
@@ -100,12 +111,14 @@ class CameraFeed:
                     self.frames_dropped_stalled += 1
                     continue
                 self.writer.publish(frame.image, frame.frame_number, int(frame.device_timestamp_ms * 1e6))
-                self._renders.append(render)
+
+    def io_thread_ids(self) -> dict[str, int]:
+        thread = self._thread
+        return {f"camera-feed-{self.name}": thread.native_id} if thread is not None and thread.native_id else {}
 
     def stats(self) -> dict:
-        with self._lock:
-            renders = list(self._renders)
-            walls = sorted(r[0] for r in renders)
+        renders = list(self.source.renders)
+        walls = sorted(r[0] for r in renders)
         out = {
             "shared_memory": self.writer.name,
             "plugged": self._plugged.is_set(),

@@ -199,6 +199,7 @@ class _CommandListener(can.Listener):
         self._owner = owner
 
     def on_message_received(self, msg: can.Message) -> None:
+        self._owner.command_thread_id = threading.get_native_id()  # the Notifier's, for its scheduling
         self._owner._on_frame(msg)
 
     def on_error(self, exc: Exception) -> None:
@@ -304,6 +305,7 @@ class SimPiper:
         self._bus: can.BusABC | None = None
         self._notifier: can.Notifier | None = None
         self._thread: threading.Thread | None = None
+        self.command_thread_id: int | None = None  # known once a command frame arrived
         self._stop = threading.Event()
         self._build_frames()
 
@@ -345,6 +347,15 @@ class SimPiper:
         if self._bus is not None:
             self._bus.shutdown()
             self._bus = None
+
+    def io_thread_ids(self) -> dict[str, int]:
+        """Native ids of the streaming thread and the command receiver (once known)."""
+        out = {}
+        if self._thread is not None and self._thread.native_id:
+            out["sim-piper-stream"] = self._thread.native_id
+        if self.command_thread_id is not None:
+            out["sim-piper-commands"] = self.command_thread_id
+        return out
 
     def __enter__(self) -> "SimPiper":
         return self.start()

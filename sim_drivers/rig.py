@@ -80,9 +80,15 @@ def _leader_link_target(leader: SimAliciaD) -> str:
 class SimulatedRig:
     """Runs the devices of ``spec`` in this process; `start()`, then `stop()` (or `run()`)."""
 
-    def __init__(self, spec: SimRigSpec, *, owner_pid: int | None = None) -> None:
+    def __init__(self, spec: SimRigSpec, *, owner_pid: int | None = None,
+                 schedule: Callable[[dict[str, int]], str] | None = None) -> None:
+        """``schedule(threads)`` applies the spec's device scheduling to ``name -> native id`` and
+        says what they got (the product's own policy, handed in by whoever starts the rig)."""
         self.spec = spec
         self.owner_pid = owner_pid
+        self._schedule = schedule
+        self._scheduled: dict[str, int] = {}
+        self.scheduling = "default scheduling"
         self.runtime_dir = Path(spec.runtime_dir)
         self.clock = OperatorClock(spec.operator.time_scale)
         self.operator: SyntheticOperator | None = None
@@ -112,7 +118,7 @@ class SimulatedRig:
             can_path = self.runtime_dir / pub.CAN_SOCKET
             self.hub = UnixCanHub(can_path, bitrate=spec.can_bitrate).start()
             self.follower = SimPiper(channel=str(can_path), interface=INTERFACE_NAME,
-                                     bus_kwargs={"bitrate": spec.can_bitrate})
+                                     initial_joints_rad=spec.follower_start_rad, bus_kwargs={"bitrate": spec.can_bitrate})
             self.follower.start()
             self.leader = SimAliciaD(self._leader_pose, protocol=spec.leader_protocol)
             self.leader.start()
@@ -193,15 +199,36 @@ class SimulatedRig:
                 if on_ready is not None:
                     on_ready(publication)
                 watcher = self._owner_watch()
+                self._schedule_new_threads()
                 while not self.stopped.wait(OWNER_POLL_S):
                     if watcher is not None and not watcher():
                         self.stop(f"its owner (pid {self.owner_pid}) is gone")
+                    self._schedule_new_threads()  # the command receiver's id is known once commands come
                 return self.stop_reason
             finally:
                 self._teardown()
         finally:
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
+
+    def device_thread_ids(self) -> dict[str, int]:
+        """The threads that stand in for hardware: CAN stream and commands, the bus, the leader's
+        replies, the camera feeds."""
+        out: dict[str, int] = {}
+        for part in (self.follower, self.leader, self.hub, *self.feeds.values()):
+            if part is not None:
+                out.update(part.io_thread_ids())
+        return out
+
+    def _schedule_new_threads(self) -> None:
+        if self._schedule is None:
+            return
+        current = self.device_thread_ids()
+        new = {name: tid for name, tid in current.items() if self._scheduled.get(name) != tid}
+        if new:
+            self.scheduling = self._schedule(new)
+            self._scheduled.update(new)
+            log.info("scheduling of the simulated devices (%s): %s", ", ".join(sorted(new)), self.scheduling)
 
     def _owner_watch(self) -> Callable[[], bool] | None:
         """A check that the process this rig serves still runs (None: started by hand)."""
@@ -243,6 +270,7 @@ class SimulatedRig:
         return {
             "ok": True,
             "pid": os.getpid(),
+            "scheduling": self.scheduling,
             "operator_time_s": self.clock.now(),
             "follower": {key: _jsonable(getattr(follower, key)) for key in follower.__dataclass_fields__}
             | {"frames_sent": stats.frames_sent, "commands_received": stats.commands_received,
@@ -314,12 +342,12 @@ def describe(publication: pub.SimRigPublication) -> str:
     return "\n".join(lines)
 
 
-def run_sim_rig(spec: SimRigSpec, *, owner_pid: int | None = None,
-                announce: Callable[[str], None] | None = None) -> int:
+def run_sim_rig(spec: SimRigSpec, *, owner_pid: int | None = None, announce: Callable[[str], None] | None = None,
+                schedule: Callable[[dict[str, int]], str] | None = None) -> int:
     """The body of `isr-teleop sim-rig`: runs until stopped; 0 after a clean stop."""
     # Short GIL slices: the leader's replies and the CAN stream answer on time while a camera renders.
     sys.setswitchinterval(SWITCH_INTERVAL_S)
-    rig = SimulatedRig(spec, owner_pid=owner_pid)
+    rig = SimulatedRig(spec, owner_pid=owner_pid, schedule=schedule)
     reason = rig.run(on_ready=(lambda p: announce(describe(p) + "\nrunning; stop with Ctrl-C or SIGTERM"))
                      if announce else None)
     if announce:

@@ -11,25 +11,30 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 
 
-def test_bench_record_runs_every_write_path_and_front_end(tmp_path):
+def test_bench_record_runs_every_write_path_front_end_and_placement(tmp_path):
     out = tmp_path / "bench.json"
     # A subprocess, as the benchmark is run: it starts a worker process per run. --parallel keeps
     # this short; the figures of a parallel run are not comparable, only its completeness is checked.
+    # Three runs cover both write paths, both front ends and both places the simulators run in.
+    runs = "isr-teleop:headless@in-process,isr-teleop:tui@own,lerobot@own"
     proc = subprocess.run(
         [sys.executable, str(REPO / "benchmarks" / "bench_record.py"), "--durations", "3", "--warmup-s", "0",
-         "--estop-trials", "2", "--parallel", "--workdir", str(tmp_path / "work"), "--json", str(out)],
+         "--estop-trials", "2", "--runs", runs, "--parallel", "--workdir", str(tmp_path / "work"),
+         "--json", str(out)],
         cwd=REPO, capture_output=True, text=True, timeout=240,
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr[-4000:]
-    assert ("| metric | target | isr-teleop headless 3 s | isr-teleop + TUI 3 s | LeRobot default 3 s |"
-            in proc.stdout)
+    assert ("| metric | target | isr-teleop headless · sims in-process 3 s | isr-teleop + TUI · sim-rig process 3 s "
+            "| LeRobot default · sim-rig process 3 s |" in proc.stdout)
     assert "Command: `" in proc.stdout and "nproc" in proc.stdout and "Load average" in proc.stdout
     assert "RSS flat in episode length" in proc.stdout
-    assert "| isr-teleop + TUI | 2 |" in proc.stdout  # the e-stop latency table
+    assert "| leader sample age at the tick p99 / max (ms) |" in proc.stdout
+    assert "| isr-teleop + TUI · sim-rig process | 2 |" in proc.stdout  # the e-stop latency table
 
     report = json.loads(out.read_text())
     assert report["machine"]["nproc"] >= 1 and len(report["loadavg_start"]) == 3
     runs = report["results"]
+    assert list(runs) == runs_named(runs) == ["isr-teleop:headless@in-process", "isr-teleop:tui@own", "lerobot@own"]
     assert all(run["error"] is None for run in runs.values()), {k: r["error"] for k, r in runs.items()}
     for name, run in runs.items():
         episode = run["episodes"][0]
@@ -39,10 +44,16 @@ def test_bench_record_runs_every_write_path_and_front_end(tmp_path):
         assert episode["save_to_ready_s"] > 0
         assert episode["cpu_recording"]["cores"] > 0
         assert episode["rss"]["peak_mb"] > 0 and episode["rss"]["end_mb"] > 0
-    for name in ("isr-teleop:headless", "isr-teleop:tui"):
+    for name in ("isr-teleop:headless@in-process", "isr-teleop:tui@own"):
         episode, estops = runs[name]["episodes"]
         assert episode["copy_done_s"] >= episode["save_to_ready_s"] > 0
         assert 2 <= episode["isr_kept"] <= episode["isr_total"]
         assert episode["process_cpu"]["processes"]["daemon"] > 0
         assert len(estops["estop_latency_ms"]) == 2 and all(v > 0 for v in estops["estop_latency_ms"])
-    assert runs["isr-teleop:tui"]["episodes"][0]["process_cpu"]["processes"]["tui"] > 0
+    processes = runs["isr-teleop:tui@own"]["episodes"][0]["process_cpu"]["processes"]
+    assert processes["tui"] > 0 and processes["sim-rig"] > 0  # the simulators' CPU is the sim-rig's
+    assert "sim-rig" not in runs["isr-teleop:headless@in-process"]["episodes"][0]["process_cpu"]["processes"]
+
+
+def runs_named(runs: dict) -> list[str]:
+    return [run["mode"] for run in runs.values()]

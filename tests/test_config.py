@@ -22,6 +22,7 @@ def test_shipped_configs_load():
     assert sim.dataset.video_codec == "h264"
     assert sim.raw_dir == sim.dataset.root / sim.dataset.name / "raw"
     assert sim.isr_dir == sim.dataset.root / sim.dataset.name / "isr"
+    assert not sim.sim_rig.in_recording_process and sim.sim_rig.runtime_dir.is_absolute()
     real = load_config(CONFIG_DIR / "piper_alicia.toml")
     assert not real.simulated
     assert real.follower.interface == "socketcan" and real.follower.channel == "can0"
@@ -64,11 +65,14 @@ def test_alicia_preset_gives_the_published_factors():
         ("dataset", "video_codec", "mjpeg", "allowed values are h264"),
         ("dataset", "name", "a/b", "must be a plain directory name"),
         ("daemon", "on_sigterm", "explode", "allowed values are save, discard"),
+        ("sim_rig", "runtime_dir", "/tmp/" + "d" * 100, "at most 107 fit a Unix socket"),
+        ("sim_rig", "start_timeout_s", 0, "sim_rig.start_timeout_s = 0: must be > 0"),
+        ("sim_rig", "in_recording_process", "yes", "sim_rig.in_recording_process = 'yes'"),
     ],
 )
 def test_bad_values_name_key_value_and_range(section, key, value, fragment):
     data = _sim_data()
-    data[section][key] = value
+    data.setdefault(section, {})[key] = value
     with pytest.raises(ConfigError) as err:
         parse_config(data)
     assert fragment in str(err.value)

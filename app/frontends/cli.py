@@ -89,6 +89,17 @@ def _cmd_tui(args) -> int:
     return run_tui(socket_path=config.daemon.socket_path, attach=False, config=config, config_path=args.config)
 
 
+def _device_scheduler(spec):
+    """The product's thread-scheduling policy for the simulated devices' threads."""
+    from app.recording.scheduling import schedule_threads
+
+    def schedule(threads: dict[str, int]) -> str:
+        return schedule_threads(threads, realtime_priority=spec.device_realtime_priority,
+                                nice=spec.device_nice).summary()
+
+    return schedule
+
+
 def _cmd_sim_rig(args) -> int:
     """The simulated devices in this process until stopped (record, tui and demo start it themselves)."""
     from drivers.cameras import CameraError
@@ -108,7 +119,8 @@ def _cmd_sim_rig(args) -> int:
                 print(f"config error: {config.source}: rig.simulated = false: this config is a real rig", file=sys.stderr)
                 return 2
             spec = spec_for(config)
-        return run_sim_rig(spec, owner_pid=args.owner_pid, announce=lambda text: print(text, flush=True))
+        return run_sim_rig(spec, owner_pid=args.owner_pid, announce=lambda text: print(text, flush=True),
+                           schedule=_device_scheduler(spec))
     except (SimRigError, SimRigSpecError, UnixCanHubError, CameraError, OSError) as exc:
         print(f"sim-rig error: {exc}", file=sys.stderr)
         return 1

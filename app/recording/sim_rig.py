@@ -40,6 +40,10 @@ def spec_for(config: RigConfig) -> SimRigSpec:
         leader_gain=tuple(config.mapping.gain),
         leader_offset_rad=tuple(config.mapping.offset_rad),
         leader_protocol="g3" if config.leader.protocol in ("auto", "g3") else "g2",
+        # Just below the recording process's critical threads: the simulated hardware answers before
+        # the product's background work, as real hardware does, but never before its control tick.
+        device_realtime_priority=max(config.timing.realtime_priority - 1, 0),
+        device_nice=config.timing.nice,
     )
 
 
@@ -149,8 +153,9 @@ def find_sim_rig(config: RigConfig) -> pub.SimRigPublication | None:
         return publication
 
 
-def start_sim_rig(config: RigConfig, spec: SimRigSpec) -> SimRigConnection:
-    runtime_dir = Path(config.sim_rig.runtime_dir)
+def start_sim_rig(spec: SimRigSpec, *, timeout_s: float) -> SimRigConnection:
+    """A new sim-rig for ``spec``, a child of this process that ends with it."""
+    runtime_dir = Path(spec.runtime_dir)
     runtime_dir.mkdir(parents=True, exist_ok=True, mode=0o700)
     spec_path = runtime_dir / pub.SPEC_FILE
     spec_path.write_text(spec.to_json())
@@ -159,7 +164,7 @@ def start_sim_rig(config: RigConfig, spec: SimRigSpec) -> SimRigConnection:
         offset = log_file.tell()
         proc = subprocess.Popen(sim_rig_command(spec_path, os.getpid()), stdin=subprocess.DEVNULL, stdout=log_file,
                                 stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"))
-    deadline = time.monotonic() + config.sim_rig.start_timeout_s
+    deadline = time.monotonic() + timeout_s
     while True:
         try:
             publication = pub.read_publication(runtime_dir)
@@ -175,7 +180,7 @@ def start_sim_rig(config: RigConfig, spec: SimRigSpec) -> SimRigConnection:
         if time.monotonic() > deadline:
             proc.kill()
             proc.wait()
-            raise pub.SimRigError(f"the simulated rig did not come up within {config.sim_rig.start_timeout_s:g} s "
+            raise pub.SimRigError(f"the simulated rig did not come up within {timeout_s:g} s "
                                   f"(log: {log_path}): {_last_line(log_path, offset)}")
         time.sleep(_POLL_S)
 
@@ -201,4 +206,4 @@ def connect_sim_rig(config: RigConfig) -> SimRigConnection:
         _check_usable(publication, spec)
         log.info("using the simulated rig already running (pid %d) in %s", publication.pid, publication.runtime_dir)
         return SimRigConnection(publication, None, None)
-    return start_sim_rig(config, spec)
+    return start_sim_rig(spec, timeout_s=config.sim_rig.start_timeout_s)

@@ -155,6 +155,10 @@ class UnixCanHub:
     def __exit__(self, *exc_info: object) -> None:
         self.stop()
 
+    def io_thread_ids(self) -> dict[str, int]:
+        thread = self._thread
+        return {"unix-can-hub": thread.native_id} if thread is not None and thread.native_id else {}
+
     def stats(self) -> HubStats:
         with self._lock:
             return HubStats(nodes=len(self._nodes), frames_relayed=self._relayed, frames_dropped=self._dropped,
