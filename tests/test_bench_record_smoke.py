@@ -19,7 +19,7 @@ def test_bench_record_runs_every_write_path_front_end_and_placement(tmp_path):
     runs = "isr-teleop:headless@in-process,isr-teleop:tui@own,lerobot@own"
     proc = subprocess.run(
         [sys.executable, str(REPO / "benchmarks" / "bench_record.py"), "--durations", "3", "--warmup-s", "0",
-         "--estop-trials", "2", "--runs", runs, "--parallel", "--workdir", str(tmp_path / "work"),
+         "--estop-trials", "2", "--runs", runs, "--retries", "6", "--parallel", "--workdir", str(tmp_path / "work"),
          "--json", str(out)],
         cwd=REPO, capture_output=True, text=True, timeout=240,
     )

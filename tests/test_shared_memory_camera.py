@@ -111,7 +111,7 @@ def test_a_live_writer_keeps_its_ring(writer, name):
     assert child.returncode != 0 and f"is being written by process {os.getpid()}" in child.stderr
 
 
-def test_a_killed_writer_and_a_stalled_one_end_the_stream_with_the_reason(name, writer):
+def test_a_killed_writer_ends_the_stream_and_so_does_a_stall_when_a_timeout_is_set(name, writer):
     script = ("import sys, time\n"
               "from drivers.cameras.shared_memory import SharedMemoryFrameWriter\n"
               "import numpy as np\n"
@@ -122,7 +122,7 @@ def test_a_killed_writer_and_a_stalled_one_end_the_stream_with_the_reason(name, 
     child = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
     try:
         assert child.stdout.readline().strip() == "ready"
-        source = SharedMemoryFrameSource(name + "k", W, H, frame_timeout_s=30.0)
+        source = SharedMemoryFrameSource(name + "k", W, H)  # no timeout: only the writer's end ends it
         source.open()
         child.kill()
         child.wait()

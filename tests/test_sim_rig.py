@@ -133,6 +133,9 @@ def test_sim_rig_process_serves_the_real_drivers_takes_faults_and_stops_on_sigte
         client.call("camera", name="wrist", action="replug")
         camera.connect()
         assert camera.wait_for_frame(timeout=10) is not None
+        client.call("camera", name="wrist", action="stall", seconds=1.5)  # late, not gone: stale, then back
+        wait_until(lambda: camera.stats().stale, 10, what="the stall")
+        wait_until(lambda: not camera.stats().stale and camera.stats().status == "streaming", 10, what="frames again")
         for bad, reason in ((dict(cmd="dance"), "unknown command 'dance'"),
                             (dict(cmd="inject", device="follower", fault="fire"), "unknown follower fault 'fire'"),
                             (dict(cmd="inject", device="cameras", fault="x"), "device must be 'leader' or 'follower'"),

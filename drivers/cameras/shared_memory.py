@@ -9,9 +9,11 @@ never registers it with a resource tracker (Python 3.12's would remove the write
 reader exits).
 
 How a stream ends, as with a camera on a cable: the writer closes the ring (an unplug) and
-`read_frame()` returns None; the writer's process is gone (killed) or sends nothing for
-`frame_timeout_s` and it raises `CameraError` saying which; `open()` of a ring that does not
-exist, is closed or has other dimensions raises `CameraError` naming the ring.
+`read_frame()` returns None; the writer's process is gone (killed) and it raises `CameraError`
+saying so; `open()` of a ring that does not exist, is closed or has other dimensions raises
+`CameraError` naming the ring. A writer that is alive but late (a loaded machine) only delays
+frames, which `Camera` reports as staleness; with `frame_timeout_s` set, a silence that long ends
+the stream as well.
 """
 
 from __future__ import annotations
@@ -129,13 +131,13 @@ class _ReadOnlyRing:
 class SharedMemoryFrameSource:
     """Frames of the ring ``name``; ``width`` x ``height`` RGB is what the camera expects."""
 
-    def __init__(self, name: str, width: int, height: int, *, frame_timeout_s: float = 1.0,
+    def __init__(self, name: str, width: int, height: int, *, frame_timeout_s: float | None = None,
                  camera_name: str | None = None) -> None:
-        if not frame_timeout_s > 0:
-            raise ValueError(f"frame_timeout_s must be > 0, got {frame_timeout_s!r}")
+        if frame_timeout_s is not None and not frame_timeout_s > 0:
+            raise ValueError(f"frame_timeout_s must be > 0 or None, got {frame_timeout_s!r}")
         self.name = name
         self.width, self.height = int(width), int(height)
-        self.frame_timeout_s = float(frame_timeout_s)
+        self.frame_timeout_s = None if frame_timeout_s is None else float(frame_timeout_s)
         self.camera_name = camera_name or name
         self.frames_skipped = 0
         self.frames_repeated = 0  # a ring never hands out the same frame twice
@@ -250,7 +252,7 @@ class SharedMemoryFrameSource:
                 continue  # the writer came round during the copy: take the newer frame
             now = time.monotonic()
             silent_for = now - self._last_frame_at
-            if silent_for > self.frame_timeout_s:
+            if self.frame_timeout_s is not None and silent_for > self.frame_timeout_s:
                 raise CameraError(f"camera {self.camera_name!r}: no frame in shared memory {self.name!r} for "
                                   f"{silent_for:.1f} s (the writer stalled)")
             if silent_for > _LIVENESS_PERIODS * self._period_s and now - checked_writer_at > self._period_s:
