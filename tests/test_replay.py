@@ -4,6 +4,7 @@ after the engage ramp and through the same limits; --dry-run checks without movi
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -19,15 +20,42 @@ def recorded(synthetic_recording):
     return sim_config(synthetic_recording.parent, name=synthetic_recording.name)
 
 
-def test_dry_run_checks_and_prints(recorded, capsys):
+def test_dry_run_prints_duration_and_peak_speed_at_each_pace(recorded, capsys):
     config = recorded
-    code = run_replay(config, root=config.dataset.root, name=config.dataset.name, episode=0, dry_run=True)
-    out = capsys.readouterr().out
-    assert code == 0
-    assert "actions at 30 fps" in out and "dry run: nothing moved" in out
-    assert run_replay(config, root=config.dataset.root, name=config.dataset.name, episode=0, copy="isr",
-                      dry_run=True) == 0
-    assert "plays faster than it was recorded" in capsys.readouterr().out
+    where = dict(root=config.dataset.root, name=config.dataset.name, episode=0, dry_run=True)
+    assert run_replay(config, **where) == 0
+    raw_out = capsys.readouterr().out
+    assert "played at the recorded pace (capture_time_ns[:, 0])" in raw_out and "dry run: nothing moved" in raw_out
+    assert "peak joint speed" in raw_out and "x the recorded" not in raw_out
+    # The standardized copy at its recorded pace takes as long as the operator did ...
+    assert run_replay(config, copy="isr", **where) == 0
+    assert "x the recorded" not in capsys.readouterr().out
+    # ... and at the dataset's pace much less.
+    assert run_replay(config, copy="isr", pace="dataset", **where) == 0
+    assert "x the recorded" in capsys.readouterr().out
+
+
+def test_the_standardized_copy_keeps_the_recorded_timing(recorded):
+    config = recorded
+    raw = load_plan(config, config.raw_dir, 0)
+    isr = load_plan(config, config.isr_dir, 0)
+    fast = load_plan(config, config.isr_dir, 0, pace="dataset")
+    assert len(isr.actions) < len(raw.actions)
+    assert isr.duration_s == pytest.approx(raw.duration_s)  # first and last frame are kept
+    assert fast.duration_s == pytest.approx((len(isr.actions) - 1) / fast.fps)
+    assert fast.speed_up > 2 and fast.peak_joint_speed_rad_s > isr.peak_joint_speed_rad_s
+    # Between kept frames the plan interpolates in joint space: halfway between two kept actions.
+    a, b = isr.times_s[1], isr.times_s[2]
+    np.testing.assert_allclose(isr.target((a + b) / 2), (isr.actions[1] + isr.actions[2]) / 2)
+
+
+def test_faster_than_recorded_on_the_real_rig_asks_first(recorded, capsys):
+    config = replace(recorded, simulated=False)
+    where = dict(root=config.dataset.root, name=config.dataset.name, episode=0, copy="isr", pace="dataset")
+    asked = []
+    code = run_replay(config, ask=lambda prompt: asked.append(prompt) or "no", **where)
+    assert code == 1 and "faster than the operator moved" in asked[0]
+    assert "not moved" in capsys.readouterr().out
 
 
 def test_errors_are_clear(recorded, tmp_path, capsys):
@@ -46,10 +74,11 @@ def test_errors_are_clear(recorded, tmp_path, capsys):
         load_plan(config, foreign, 0)
 
 
-def test_replay_follows_the_recorded_actions_within_limits(recorded):
+@pytest.mark.parametrize("copy", ["raw", "isr"])
+def test_replay_follows_the_recorded_motion_within_limits(recorded, copy):
     config = recorded
-    plan = load_plan(config, config.raw_dir, 0)
-    assert plan.actions.shape[1] == 7 and len(plan.actions) > 30
+    plan = load_plan(config, config.raw_dir if copy == "raw" else config.isr_dir, 0)
+    assert plan.actions.shape[1] == 7
     rig = Rig(config)
     sent = []
     try:
@@ -65,6 +94,7 @@ def test_replay_follows_the_recorded_actions_within_limits(recorded):
     finally:
         rig.disconnect()
     assert result["frames"] == len(plan.actions)
+    assert result["ticks"] == int(np.ceil(plan.duration_s * config.fps)) + 1  # the control rate, not the frames
     steps = np.abs(np.diff(np.asarray(sent), axis=0))
     assert np.all(steps <= np.asarray(config.safety.max_step_rad) + 1e-9)  # never jumps
     # The last command is the last recorded action (the recording itself respected the limits).

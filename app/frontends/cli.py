@@ -76,7 +76,7 @@ def _cmd_replay(args) -> int:
 
     config = _config_from(args)
     return run_replay(config, root=Path(args.root), name=args.name, episode=args.episode, copy=args.copy,
-                      dry_run=args.dry_run)
+                      pace=args.pace, dry_run=args.dry_run, assume_yes=args.yes)
 
 
 def _cmd_tui(args) -> int:
@@ -237,8 +237,13 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--name", required=True, help="dataset name")
     rep.add_argument("--episode", type=int, required=True)
     rep.add_argument("--copy", choices=("raw", "isr"), default="raw")
+    rep.add_argument("--pace", choices=("recorded", "dataset"), default="recorded",
+                     help="recorded: each action at its capture time, as the operator moved (default); "
+                          "dataset: at frame_index / fps (the standardized copy then plays much faster)")
     rep.add_argument("--config", type=Path, default=None, help="rig config (default: the simulated rig)")
     rep.add_argument("--dry-run", action="store_true", help="check and print without moving")
+    rep.add_argument("--yes", action="store_true",
+                     help="do not ask before playing faster than recorded on the real rig")
     rep.set_defaults(func=_cmd_replay)
 
     tui = sub.add_parser("tui", help="record episodes from the operator's terminal UI",
