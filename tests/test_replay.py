@@ -44,9 +44,13 @@ def test_the_standardized_copy_keeps_the_recorded_timing(recorded):
     assert isr.duration_s == pytest.approx(raw.duration_s)  # first and last frame are kept
     assert fast.duration_s == pytest.approx((len(isr.actions) - 1) / fast.fps)
     assert fast.speed_up > 2 and fast.peak_joint_speed_rad_s > isr.peak_joint_speed_rad_s
-    # Between kept frames the plan interpolates in joint space: halfway between two kept actions.
-    a, b = isr.times_s[1], isr.times_s[2]
-    np.testing.assert_allclose(isr.target((a + b) / 2), (isr.actions[1] + isr.actions[2]) / 2)
+    # The plan passes through every kept action at its time, and in between never leaves the range
+    # of the two neighbouring actions (no overshoot: a pause stays a pause, a limit is not crossed).
+    np.testing.assert_allclose(isr.target(isr.times_s), isr.actions, atol=1e-12)
+    middle = isr.target((isr.times_s[:-1] + isr.times_s[1:]) / 2)
+    low = np.minimum(isr.actions[:-1], isr.actions[1:]) - 1e-12
+    high = np.maximum(isr.actions[:-1], isr.actions[1:]) + 1e-12
+    assert np.all((middle >= low) & (middle <= high))
 
 
 def test_faster_than_recorded_on_the_real_rig_asks_first(recorded, capsys):
