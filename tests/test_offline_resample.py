@@ -137,7 +137,10 @@ def test_killed_run_resumes_to_the_same_copy(sim_dataset, parallel_copy, tmp_pat
 FOREIGN_FPS = 30
 
 
-def _write_foreign_dataset(root: Path, episodes: int = 2) -> Path:
+def _write_foreign_dataset(root: Path, episodes: int = 2, *, robot_type: str = "piper_foreign",
+                           gripper_full_open: float = 0.07, capture_times: bool = False) -> Path:
+    """A dataset from another tool: joints and a gripper feature, no end-effector positions, one camera;
+    optionally a one-column ``capture_time_ns`` (ticks 40 ms apart, not 1/fps)."""
     from isr.kinematics import PiperKinematics
     from sim_drivers.camera import SimCameraSource
     from sim_drivers.operator import SyntheticOperator
@@ -151,21 +154,26 @@ def _write_foreign_dataset(root: Path, episodes: int = 2) -> Path:
         "action": {"dtype": "float32", "shape": (7,), "names": list(JOINT_NAMES)},
         "observation.images.cam": {"dtype": "video", "shape": (192, 256, 3), "names": ["height", "width", "channels"]},
     }
-    writer = EpisodeDatasetWriter(root, fps=FOREIGN_FPS, features=features, robot_type="piper_foreign",
-                                  encoder_threads=1)
+    if capture_times:
+        features["capture_time_ns"] = {"dtype": "int64", "shape": (1,), "names": None}
+    writer = EpisodeDatasetWriter(root, fps=FOREIGN_FPS, features=features, robot_type=robot_type,
+                                  encoder_threads=1, preset="ultrafast")
     for k in range(episodes):
         window = operator.episode_schedule(k)
         writer.open()
         for i in range(int(window.duration_s * FOREIGN_FPS)):
             sample = operator.sample(window.start_s + i / FOREIGN_FPS)
             gripper_m = 0.07 * sample.gripper
-            writer.add_frame({
+            frame = {
                 "observation.joints": sample.joints_rad.astype(np.float32),
-                "observation.gripper": np.array([gripper_m], dtype=np.float32),
+                "observation.gripper": np.array([gripper_full_open * sample.gripper], dtype=np.float32),
                 "action": np.append(sample.joints_rad, gripper_m).astype(np.float32),
                 "observation.images.cam": camera.render(sample.joints_rad, gripper_m, frame_index=i),
                 "task": f"foreign task {k % 2}",
-            })
+            }
+            if capture_times:
+                frame["capture_time_ns"] = np.array([1_700_000_000_000_000_000 + i * 40_000_000], dtype=np.int64)
+            writer.add_frame(frame)
         writer.save()
     return root
 
@@ -258,7 +266,7 @@ def test_destination_holding_a_different_dataset(sim_dataset, foreign, parallel_
     with pytest.raises(DestinationError, match=r"features not in the dataset: \['source_frame_index'\]"):
         resample_dataset(raw_dir, tmp_path / "raw_copy", default_offline_selector(raw_dir))
     # The same source with other ISR settings would mix two standardizations.
-    with pytest.raises(DestinationError, match="other settings \\(params differ"):
+    with pytest.raises(DestinationError, match=r"other settings \(params.lambda_acc: stored 0.01, requested 0.03\)"):
         resample_dataset(raw_dir, parallel_copy, default_offline_selector(raw_dir, lambda_acc=0.03))
     # Some unrelated directory.
     (tmp_path / "notes").mkdir()
@@ -266,3 +274,61 @@ def test_destination_holding_a_different_dataset(sim_dataset, foreign, parallel_
     code, err = _cli(capsys, raw_dir, tmp_path / "notes")
     assert code == 1 and "is not a LeRobot dataset" in err
     assert (tmp_path / "notes" / "todo.txt").exists()
+
+
+# ── datasets from other tools, without surprises ───────────────────────────────────────
+
+
+def test_a_one_column_capture_time_feature_gives_the_times(tmp_path, capsys):
+    src = _write_foreign_dataset(tmp_path / "timed", episodes=1, capture_times=True)
+    code, _err = _cli(capsys, src, tmp_path / "copy", "--workers", "1", "--state-feature", "observation.joints",
+                      "--gripper", "observation.gripper")
+    assert code == 0
+    entry = read_isr_meta(tmp_path / "copy")["episodes"]["0"]
+    assert entry["timestamps"] == "capture_time_ns[:, 0]"  # 40 ms ticks, not frame_index / fps
+
+
+def test_a_gripper_in_other_units_is_scaled_by_its_own_range_and_a_clipping_scale_is_refused(tmp_path, capsys):
+    src = _write_foreign_dataset(tmp_path / "unit", episodes=1, gripper_full_open=1.0)
+    flags = ("--workers", "1", "--state-feature", "observation.joints", "--gripper", "observation.gripper")
+    code, err = _cli(capsys, src, tmp_path / "clipped", *flags, "--gripper-max", "0.07")
+    assert code == 2
+    assert "--gripper-max 0.07 would clip the gripper signal observation.gripper[:, 0]" in err
+    assert "values reach 1" in err and "Give --gripper-max 1" in err
+    code, err = _cli(capsys, src, tmp_path / "copy", *flags)
+    assert code == 0 and "fully open = 1, the dataset's largest value" in err
+    entry = read_isr_meta(tmp_path / "copy")["episodes"]["0"]
+    assert entry["gripper"] == "observation.gripper[:, 0] / 1.0"
+    assert entry.get("forced_frames", 0) > 0  # the gripper's open/close events were found and kept
+
+
+def test_kinematics_are_said_and_refused_for_another_robot_unless_asked(tmp_path, capsys):
+    src = _write_foreign_dataset(tmp_path / "arm", episodes=1, robot_type="so100")
+    renamed = tmp_path / "arm-state"
+    shutil.copytree(src, renamed)
+    # Make the joints the default state feature, as many LeRobot datasets name them.
+    info = read_info(renamed)
+    info["features"]["observation.state"] = info["features"].pop("observation.joints")
+    (renamed / "meta" / "info.json").write_text(json.dumps(info))
+    for path in (renamed / "data").rglob("*.parquet"):
+        import pyarrow.parquet as pq
+
+        table = pq.read_table(path)
+        pq.write_table(table.rename_columns(["observation.state" if c == "observation.joints" else c
+                                             for c in table.column_names]), path)
+    code, err = _cli(capsys, renamed, tmp_path / "refused", "--workers", "1")
+    assert code == 1 and "robot type is 'so100', not a Piper" in err and "--piper-fk" in err
+    code, err = _cli(capsys, renamed, tmp_path / "copy", "--workers", "1", "--piper-fk", "--gripper", "none")
+    assert code == 0
+    assert "positions: Piper FK (tcp) of observation.state[:, 0:6] (rad) (the dataset has no end-effector" in err
+    meta = read_isr_meta(tmp_path / "copy")
+    assert meta["offline"]["positions_from_kinematics"] is True
+    assert meta["episodes"]["0"]["positions_from_kinematics"] is True
+
+
+def test_other_settings_are_refused_naming_stored_and_requested(foreign, tmp_path, capsys):
+    flags = ("--workers", "1", "--state-feature", "observation.joints", "--gripper", "none")
+    assert _cli(capsys, foreign, tmp_path / "copy", *flags)[0] == 0
+    code, err = _cli(capsys, foreign, tmp_path / "copy", *flags, "--d-target", "0.08")
+    assert code == 1 and "params.d_target: stored 0.05, requested 0.08" in err
+

@@ -95,11 +95,11 @@ def _cmd_demo(args) -> int:
     return run_demo(config_path=args.config, root=args.root, episodes=args.episodes)
 
 
-def _position_source_from(args, features: dict):
+def _position_source_from(args, info: dict, stats: dict):
     from app.standardize.sources import parse_slice, resolve_position_source
 
     return resolve_position_source(
-        features,
+        info["features"],
         ee_feature=args.ee_feature,
         ee_columns=parse_slice(args.ee_slice) if args.ee_slice else None,
         state_feature=args.state_feature,
@@ -107,25 +107,38 @@ def _position_source_from(args, features: dict):
         joints_in_degrees=args.joints_in_degrees,
         gripper=args.gripper,
         gripper_max=args.gripper_max,
+        stats=stats,
+        robot_type=info.get("robot_type"),
+        piper_fk=args.piper_fk,
     )
 
 
-def _selector_from(args, features: dict):
+def _selector_from(args, root: Path):
+    """The selector the flags describe for the dataset at `root`; says where positions and the
+    gripper scale come from when they are not named."""
+    from app.standardize.resample import read_source_info, read_source_stats
     from app.standardize.sources import isr_settings_from_config, make_selector
 
+    info = read_source_info(root)
+    source = _position_source_from(args, info, read_source_stats(root))
+    if source.positions_from_kinematics:
+        print(f"positions: {source.describe_positions()} (the dataset has no end-effector feature; robot type "
+              f"{info.get('robot_type')!r})", file=sys.stderr)
+    if source.gripper_feature is not None and args.gripper_max is None:
+        print(f"gripper: {source.describe_gripper()} (fully open = {source.gripper_max:g}, {source.gripper_max_source})",
+              file=sys.stderr)
     settings = isr_settings_from_config(load_config(args.config), args.task)
     return make_selector(
-        settings, _position_source_from(args, features), d_target=args.d_target, lambda_vel=args.lambda_vel,
+        settings, source, d_target=args.d_target, lambda_vel=args.lambda_vel,
         lambda_acc=args.lambda_acc, keyframes=args.keyframes, gripper_threshold=args.gripper_threshold,
         use_capture_times=False if args.frame_times else None)
 
 
 def _cmd_resample(args) -> int:
-    from app.standardize.resample import default_worker_count, read_source_info, resample_dataset
+    from app.standardize.resample import default_worker_count, resample_dataset
 
     try:
-        info = read_source_info(args.src)
-        selector = _selector_from(args, info["features"])
+        selector = _selector_from(args, args.src)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -167,10 +180,7 @@ def _cmd_report(args) -> int:
 
     try:
         root = find_dataset(args.root)
-        from app.standardize.resample import read_source_info
-
-        info = read_source_info(root)
-        selector = _selector_from(args, info["features"])
+        selector = _selector_from(args, root)
         operators = parse_operators(args.operators) if args.operators else None
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -197,8 +207,11 @@ def _add_selection_options(p) -> None:
     g.add_argument("--joints-in-degrees", action="store_true", help="joints are in degrees (default radians)")
     g.add_argument("--gripper", default=None, metavar="FEATURE[:INDEX]|none",
                    help="gripper signal (default: the column named 'gripper' of the state feature, if any)")
-    g.add_argument("--gripper-max", type=float, default=0.07,
-                   help="gripper value when fully open, in the feature's unit (default 0.07 m, the Piper stroke)")
+    g.add_argument("--gripper-max", type=float, default=None,
+                   help="gripper value when fully open, in the feature's unit (default: the Piper's 0.07 m stroke "
+                        "when the dataset's values fit in it, else the largest value in its stats)")
+    g.add_argument("--piper-fk", action="store_true",
+                   help="use the Piper's kinematics on the joints although the dataset's robot type is not a Piper")
     i = p.add_argument_group("ISR parameters (default: the config's [isr] for its task)")
     i.add_argument("--config", type=Path, default=None, help="config with [isr] sections (default: config/sim.toml)")
     i.add_argument("--task", default=None, help="use [isr.tasks.TASK] of the config, e.g. push_t")

@@ -20,6 +20,7 @@ pool has one worker per two CPUs: a single copy already overlaps decoding with i
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import math
 import multiprocessing as mp
@@ -36,7 +37,7 @@ import pyarrow.parquet as pq
 
 from app.datasets.editing import AppendError, append_episode
 from app.datasets.features import SOURCE_FRAME_INDEX_KEY, isr_features, user_features
-from app.datasets.layout import INFO_PATH, committed_episodes, describe_mismatch, read_info
+from app.datasets.layout import INFO_PATH, STATS_PATH, committed_episodes, describe_mismatch, read_info
 from app.datasets.lerobot_api import SUPPORTED_CODEBASE_VERSION
 from app.datasets.repair import compact_episode_metadata
 from app.datasets.storage import atomic_write_json, fsync_dir
@@ -94,6 +95,14 @@ def read_source_info(src: Path) -> dict:
     return info
 
 
+def read_source_stats(src: Path) -> dict:
+    """meta/stats.json of the dataset at `src` ({} when it has none or it is unreadable)."""
+    try:
+        return json.loads((Path(src) / STATS_PATH).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+
+
 def _is_within(path: Path, other: Path) -> bool:
     try:
         path.resolve().relative_to(other.resolve())
@@ -138,11 +147,26 @@ def check_destination(src: Path, dst: Path, src_info: dict, settings: dict | Non
         raise DestinationError(f"destination {dst} has {done} episodes but its source {src} only {total}")
     stored = meta.get("offline")
     if settings is not None and stored is not None and stored != settings:
-        changed = sorted(k for k in set(stored) | set(settings) if stored.get(k) != settings.get(k))
+        stored_flat, requested_flat = _flatten(stored), _flatten(settings)
+        changed = sorted(k for k in set(stored_flat) | set(requested_flat)
+                         if stored_flat.get(k) != requested_flat.get(k))
+        differences = "; ".join(f"{k}: stored {stored_flat.get(k)!r}, requested {requested_flat.get(k)!r}"
+                                for k in changed)
         raise DestinationError(
-            f"destination {dst} was standardized with other settings ({', '.join(changed)} differ: "
-            f"stored {({k: stored.get(k) for k in changed})}); rerun with the same options or use a new directory"
+            f"destination {dst} was standardized with other settings ({differences}); rerun with the same "
+            "options or use a new directory"
         )
+
+
+def _flatten(settings: dict, prefix: str = "") -> dict:
+    """{"params": {"d_target": 0.05}} -> {"params.d_target": 0.05}: differences name the leaf that differs."""
+    out = {}
+    for key, value in settings.items():
+        if isinstance(value, dict):
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
 
 
 def _record_settings(dst: Path, settings: dict) -> None:

@@ -75,6 +75,11 @@ class PositionSource:
     gripper_feature: str | None = None
     gripper_column: int = 0
     gripper_max: float = DEFAULT_GRIPPER_MAX_M
+    gripper_max_source: str = "the Piper's stroke"  # where gripper_max came from
+
+    @property
+    def positions_from_kinematics(self) -> bool:
+        return self.ee_feature is None
 
     def describe_positions(self) -> str:
         if self.ee_feature is not None:
@@ -123,7 +128,10 @@ def resolve_position_source(
     joint_columns: tuple[int, int] | None = None,
     joints_in_degrees: bool = False,
     gripper: str | None = None,
-    gripper_max: float = DEFAULT_GRIPPER_MAX_M,
+    gripper_max: float | None = None,
+    stats: dict | None = None,
+    robot_type: str | None = None,
+    piper_fk: bool = False,
 ) -> PositionSource:
     """Check the named features against the dataset's `features` and fill in the defaults.
 
@@ -147,11 +155,12 @@ def resolve_position_source(
 
     if ee_feature is not None and state_feature is not None:
         raise ValueError("give either --ee-feature (positions) or --state-feature (joints through FK), not both")
-    if not gripper_max > 0:
+    if gripper_max is not None and not gripper_max > 0:
         raise ValueError(f"--gripper-max must be > 0, got {gripper_max}")
     use_fk = state_feature is not None or (ee_feature is None and EE_POS_KEY not in features)
-    source = PositionSource(gripper_max=float(gripper_max), joints_in_degrees=joints_in_degrees)
+    source = PositionSource(joints_in_degrees=joints_in_degrees)
     if use_fk:
+        asked_for_joints = state_feature is not None  # --state-feature: the joints through FK, knowingly
         state_feature = state_feature or STATE_KEY
         columns = joint_columns or (0, 6)
         if columns[1] - columns[0] != 6:
@@ -162,6 +171,11 @@ def resolve_position_source(
                 f"name them with --ee-feature or --state-feature/--joint-slice. It has: {_available(features)}"
             )
         require(state_feature, "joint", columns[1])
+        if not asked_for_joints and not piper_fk and not is_piper(robot_type):
+            raise MissingFeatureError(
+                f"the dataset has no end-effector feature ({EE_POS_KEY!r}) and its robot type is {robot_type!r}, not "
+                f"a Piper: the Piper's forward kinematics of {state_feature!r} would give wrong positions. Name the "
+                "end-effector feature with --ee-feature, or pass --piper-fk if these are Piper joints after all")
         source = replace(source, state_feature=state_feature, joint_columns=columns)
     else:
         ee_feature = ee_feature or EE_POS_KEY
@@ -178,14 +192,51 @@ def resolve_position_source(
             if _feature_width(ft) != 1:
                 raise ValueError(f"--gripper {name}: the feature has {_feature_width(ft)} columns; add :INDEX")
             column = 0
-        return replace(source, gripper_feature=name, gripper_column=column)
+        return _with_gripper_scale(replace(source, gripper_feature=name, gripper_column=column), gripper_max, stats)
     for name in (source.state_feature, STATE_KEY):
         names = (features.get(name) or {}).get("names") or []
         if isinstance(names, dict):  # LeRobot v2-style {"motors": [...]}
             names = next(iter(names.values()), [])
         if "gripper" in list(names):
-            return replace(source, gripper_feature=name, gripper_column=list(names).index("gripper"))
+            found = replace(source, gripper_feature=name, gripper_column=list(names).index("gripper"))
+            return _with_gripper_scale(found, gripper_max, stats)
     return source
+
+
+def is_piper(robot_type: str | None) -> bool:
+    return robot_type is not None and "piper" in robot_type.lower()
+
+
+def _stats_range(stats: dict | None, feature: str, column: int) -> tuple[float, float] | None:
+    """(min, max) of one column from a dataset's meta/stats.json, if it has them."""
+    entry = (stats or {}).get(feature) or {}
+    try:
+        low = np.asarray(entry["min"], dtype=np.float64).reshape(-1)[column]
+        high = np.asarray(entry["max"], dtype=np.float64).reshape(-1)[column]
+    except (KeyError, IndexError, TypeError, ValueError):
+        return None
+    return float(low), float(high)
+
+
+def _with_gripper_scale(source: PositionSource, gripper_max: float | None, stats: dict | None) -> PositionSource:
+    """The gripper's fully-open value: the given one, unless the dataset's own range says that
+    would clip its values (then a clear refusal); by default the Piper's stroke (0.07 m) when the
+    values fit in it, else the largest value in the dataset's stats (a gripper in 0..1 or percent)."""
+    where = f"{source.gripper_feature}[:, {source.gripper_column}]"
+    value_range = _stats_range(stats, source.gripper_feature, source.gripper_column)
+    if gripper_max is not None:
+        if value_range is not None and value_range[1] > gripper_max * (1 + 1e-6):
+            raise ValueError(
+                f"--gripper-max {gripper_max:g} would clip the gripper signal {where}: the dataset's values reach "
+                f"{value_range[1]:g} (meta/stats.json), so every gripper event above {gripper_max:g} would be "
+                f"lost. Give --gripper-max {value_range[1]:g} (its fully-open value) or leave it out")
+        return replace(source, gripper_max=float(gripper_max), gripper_max_source="--gripper-max")
+    if value_range is None or value_range[1] <= DEFAULT_GRIPPER_MAX_M * (1 + 1e-6):
+        return replace(source, gripper_max=DEFAULT_GRIPPER_MAX_M, gripper_max_source="the Piper's stroke")
+    if value_range[1] <= 0:
+        raise ValueError(f"the gripper signal {where} never opens (its largest value is {value_range[1]:g}); "
+                         "give --gripper-max or --gripper none")
+    return replace(source, gripper_max=value_range[1], gripper_max_source="the dataset's largest value")
 
 
 @dataclass(frozen=True)
@@ -205,6 +256,8 @@ class OfflineSelector:
             "params": asdict(self.params),
             "keyframes": self.keyframes,
             "positions": self.source.describe_positions(),
+            "positions_from_kinematics": self.source.positions_from_kinematics,
+            "gripper_max_source": self.source.gripper_max_source if self.source.gripper_feature else None,
             "gripper": self.source.describe_gripper(),
             "use_capture_times": self.use_capture_times,
         }
@@ -227,6 +280,7 @@ class OfflineSelector:
         selection = select(replace(episode, columns=columns))
         info = dict(selection.info)
         info["position_key"] = self.source.describe_positions()
+        info["positions_from_kinematics"] = self.source.positions_from_kinematics
         info["gripper"] = self.source.describe_gripper()
         return Selection(selection.indices, info)
 
