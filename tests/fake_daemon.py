@@ -21,15 +21,15 @@ LEADER_POSE = (0.35, 0.15, -1.40, 0.05, -1.19, 0.30)  # follower space: J2 near,
 
 def _leader(stale=False):
     stats = SimpleNamespace(connected=True, achieved_hz=200.0, sample_age_s=0.004 if not stale else 1.8,
-                            stale=stale, timeouts=3, resyncs=0, rejected_implausible=0, port_errors=0,
-                            reconnects=0, last_error=None)
+                            stale=stale, timeouts=3, resyncs=0, rejected_implausible=0, gripper_clamps=0,
+                            error_frames=0, port_errors=0, reconnects=0, last_error=None)
     info = SimpleNamespace(serial="ADLS2026SIM00001", firmware="6.1.0", protocol="g3")
     return SimpleNamespace(stats=lambda: stats, info=info)
 
 
 def _follower(estopped=False):
     state = SimpleNamespace(stale=False, stale_reason=None, estopped=estopped, rates_hz={0x2A5: 200.0},
-                            feedback_age_s=0.003)
+                            feedback_age_s=0.003, has_fault=False, active_faults=())
     stats = SimpleNamespace(malformed_frames=0, error_frames=0, send_errors=0, bus_receive_errors=0,
                             clamped_commands=0, refused_commands=0, last_send_error=None)
     return SimpleNamespace(state=lambda: state, stats=lambda: stats, firmware="S-V1.8-8", is_connected=True)

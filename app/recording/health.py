@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 
 from app.recording.snapshot import DeviceRow, Health
+from drivers.piper import ArmFault, ArmFaultKind, describe_faults
 
 JOINT_FEEDBACK_ID = 0x2A5  # the follower's first joint-feedback frame: its rate is the feedback rate
 
@@ -42,10 +43,19 @@ def leader_row(leader) -> DeviceRow:
     else:
         health, status = Health.OK, "connected"
     errors = _nonzero({"timeouts": stats.timeouts, "resyncs": stats.resyncs,
-                       "rejected": stats.rejected_implausible, "port errors": stats.port_errors,
+                       "rejected": stats.rejected_implausible, "gripper clamped": stats.gripper_clamps,
+                       "error frames": stats.error_frames, "port errors": stats.port_errors,
                        "reconnects": stats.reconnects})
     return DeviceRow("leader", health, status, f"{stats.achieved_hz:.0f} Hz", format_age(stats.sample_age_s),
                      errors, identity, stats.last_error or "")
+
+
+def follower_faults(state) -> tuple:
+    """The faults a follower reports, without the emergency stop it is in because it was sent one."""
+    if not state.has_fault:
+        return ()
+    return tuple(f for f in state.active_faults
+                 if not (isinstance(f, ArmFault) and f.kind == ArmFaultKind.EMERGENCY_STOP))
 
 
 def follower_row(follower, channel: str) -> DeviceRow:
@@ -57,6 +67,8 @@ def follower_row(follower, channel: str) -> DeviceRow:
         health, status = Health.FAULT, "disconnected"
     elif state.stale:
         health, status = Health.FAULT, "no feedback"
+    elif follower_faults(state):
+        health, status = Health.FAULT, "fault"
     elif state.estopped:
         health, status = Health.WARN, "e-stopped"
     else:
@@ -65,8 +77,9 @@ def follower_row(follower, channel: str) -> DeviceRow:
                        "send errors": stats.send_errors, "receive errors": stats.bus_receive_errors,
                        "clamped": stats.clamped_commands, "refused": stats.refused_commands})
     rate = state.rates_hz.get(JOINT_FEEDBACK_ID, 0.0)
+    problem = state.stale_reason or describe_faults(follower_faults(state)) or stats.last_send_error or ""
     return DeviceRow("follower", health, status, f"{rate:.0f} Hz", format_age(state.feedback_age_s), errors,
-                     f"fw {follower.firmware} · {channel}", state.stale_reason or stats.last_send_error or "")
+                     f"fw {follower.firmware} · {channel}", problem)
 
 
 def camera_row(name: str, camera, settings) -> DeviceRow:
@@ -95,6 +108,9 @@ def rig_alerts(rows: tuple[DeviceRow, ...], state: str) -> tuple[str, ...]:
     out = []
     if state == "estop":
         out.append("EMERGENCY STOP: the follower is stopped. Press r to reset, then e to engage.")
+    if state == "fault":
+        out.append("FOLLOWER FAULT: the follower holds. Support the arm, clear the cause, press r to reset "
+                   "(on the real arm a reset removes motor power), then e to engage.")
     for row in rows:
         if row.health != Health.FAULT or row.status == "not connected":
             continue
@@ -102,6 +118,8 @@ def rig_alerts(rows: tuple[DeviceRow, ...], state: str) -> tuple[str, ...]:
         if row.name == "leader":
             out.append(f"leader {row.status}{why}, last sample {row.age} ago: the follower holds its pose — "
                        "check the leader's USB cable and power.")
+        elif row.name == "follower" and row.status == "fault":
+            out.append(f"follower fault{why}: recording is aborted until it is cleared and reset.")
         elif row.name == "follower":
             out.append(f"follower: {row.status}{why}: recording aborts while feedback is lost — check the CAN "
                        "cable and the arm's power; press r if it e-stopped.")

@@ -25,12 +25,13 @@ from app.config import RigConfig
 from app.datasets import lerobot_api
 from app.datasets.features import ROBOT_TYPE, build_features
 from app.recording.commands import SESSION_COMMANDS
-from app.recording.health import rig_alerts
+from app.recording.health import follower_faults, rig_alerts
 from app.recording.mapping import EngageRamp, SafetyFilter
 from app.recording.recorder import EpisodeOutcome, OutcomeKind, RecorderThread
 from app.recording.rig import Rig
 from app.recording.snapshot import DeviceRow, EpisodeState, EpisodeView, EventKind, EventLog, SessionState, Snapshot
 from app.recording.timing import EpisodeTiming
+from drivers.piper import describe_faults
 from app.standardize.worker import StandardizedCopyWorker
 
 log = logging.getLogger(__name__)
@@ -114,6 +115,7 @@ class Session:
         self._estop_requested = threading.Event()
         self._abort_unacknowledged = False  # the leader button's next press acknowledges an abort
         self._closing = False  # close() has begun: no new episode
+        self._fault: str | None = None  # the follower fault that put the session in FAULT
         self._snapshot_lock = threading.Lock()  # snapshots built off the tick (the loop is not running)
         self._last_frame_index: dict[str, int] = {}  # per camera, the frame the last tick recorded
         self._kinematics = None
@@ -334,13 +336,14 @@ class Session:
         if self._estop_requested.is_set():
             self._enter_estop()
         self._apply_commands(now, follower)
+        self._check_follower_faults(follower)
 
         leader_age = (now - leader.t_monotonic) if leader is not None else float("inf")
         leader_live = leader is not None and leader_age <= cfg.leader.stale_after_s
         if leader_live and cfg.leader.require_deadman and not leader.left_button:
             leader_live = False
 
-        if self.state == SessionState.ESTOP or self.state == SessionState.DISCONNECTED:
+        if self.state in (SessionState.ESTOP, SessionState.FAULT, SessionState.DISCONNECTED):
             return
         target, target_gripper = self.last_command, self.last_command_gripper
         if leader_live and self.state in (SessionState.ENGAGING, SessionState.TELEOP, SessionState.RECORDING, SessionState.SAVING):
@@ -435,6 +438,8 @@ class Session:
                 self._reset(follower)
             elif self.state == SessionState.ESTOP:
                 self._say(f"{name!r} ignored: emergency stop is active — reset first")
+            elif self.state == SessionState.FAULT:
+                self._say(f"{name!r} ignored: the follower reports a fault ({self._fault}) — reset first")
             elif name == "engage":
                 self._engage(now, follower)
             elif name == "disengage":
@@ -543,9 +548,36 @@ class Session:
         self.state = SessionState.ESTOP
         self._say("EMERGENCY STOP: the follower is stopped; reset to continue")
 
+    def _check_follower_faults(self, follower) -> None:
+        """A fault the follower reports (not the e-stop this session sent) aborts the episode in
+        progress and makes the session hold, as an e-stop does, until it is reset."""
+        if self.state not in (SessionState.IDLE, SessionState.ENGAGING, SessionState.TELEOP, SessionState.RECORDING,
+                              SessionState.SAVING):
+            return
+        faults = follower_faults(follower)
+        if not faults:
+            return
+        summary = describe_faults(faults)
+        self._fault = summary
+        message = (f"follower fault: {summary}; the follower holds" if self._episode is None else
+                   f"follower fault: {summary}; episode aborted, the follower holds")
+        message += " — support the arm, clear the cause, then reset (r)"
+        if self._episode is not None:
+            record = self._episode
+            self._end_episode(save=False, reason=f"follower fault: {summary}")
+            record.state = EpisodeState.ABORTED
+            self._abort_unacknowledged = True
+            self._say(message, kind=EventKind.EPISODE, data=record.view().to_wire())
+        else:
+            self._say(message)
+        log.warning(message)
+        self._ramp = None
+        self._record_after_engage = False
+        self.state = SessionState.FAULT
+
     def _reset(self, follower) -> None:
-        if self.state != SessionState.ESTOP:
-            self._say("reset ignored: no emergency stop is active")
+        if self.state not in (SessionState.ESTOP, SessionState.FAULT):
+            self._say("reset ignored: no emergency stop or follower fault is active")
             return
         try:
             self.rig.follower.recover()
@@ -555,8 +587,16 @@ class Session:
         state = self.rig.follower.state()
         self.last_command = np.clip(np.asarray(state.joints_rad, dtype=np.float64), self.safety.lo, self.safety.hi)
         self.last_command_gripper = float(state.gripper_m)
+        still = follower_faults(state)
+        if still:
+            self._fault = describe_faults(still)
+            self.state = SessionState.FAULT
+            self._say(f"the follower still reports a fault after the reset ({self._fault}): clear its cause first")
+            return
+        cleared = "follower fault" if self.state == SessionState.FAULT else "emergency stop"
+        self._fault = None
         self.state = SessionState.IDLE
-        self._say("emergency stop cleared: the follower is enabled and holds; engage to continue")
+        self._say(f"{cleared} cleared: the follower is enabled and holds; engage to continue")
 
     # ------------------------------------------------------------------ results from other threads
     def _drain_outcomes(self) -> None:
@@ -692,6 +732,7 @@ class Session:
             follower_joints=None if follower is None else tuple(np.asarray(follower.joints_rad, dtype=float).tolist()),
             follower_gripper=None if follower is None else float(follower.gripper_m),
             follower_age_s=None if follower is None else follower.feedback_age_s,
+            follower_faults=() if follower is None else tuple(f.description for f in follower_faults(follower)),
             command_joints=None if self.last_command is None else tuple(self.last_command.tolist()),
             command_gripper=self.last_command_gripper,
             loop_hz=self._loop_figures[0],

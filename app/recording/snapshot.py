@@ -29,6 +29,7 @@ class SessionState(enum.StrEnum):
     RECORDING = "recording"
     SAVING = "saving"
     ESTOP = "estop"
+    FAULT = "fault"  # the follower reports a fault (collision, stall, over-temperature...): it holds
     FAILED = "failed"  # the daemon could not start the session (reported, never entered by the tick)
 
 
@@ -142,6 +143,7 @@ class Snapshot:
     follower_joints: tuple[float, ...] | None = None
     follower_gripper: float | None = None
     follower_age_s: float | None = None
+    follower_faults: tuple[str, ...] = ()  # what the follower reports, one line per fault
     command_joints: tuple[float, ...] | None = None
     command_gripper: float | None = None
     loop_hz: float = 0.0
@@ -177,6 +179,7 @@ class Snapshot:
             "follower_joints": _rounded(self.follower_joints),
             "follower_gripper": _number(self.follower_gripper),
             "follower_age_s": _number(self.follower_age_s, 4),
+            "follower_faults": list(self.follower_faults),
             "command_joints": _rounded(self.command_joints),
             "command_gripper": _number(self.command_gripper),
             "loop_hz": round(self.loop_hz, 2),
@@ -208,6 +211,7 @@ class Snapshot:
             follower_joints=_tuple(data.get("follower_joints")),
             follower_gripper=data.get("follower_gripper"),
             follower_age_s=data.get("follower_age_s"),
+            follower_faults=tuple(data.get("follower_faults") or ()),
             command_joints=_tuple(data.get("command_joints")),
             command_gripper=data.get("command_gripper"),
             loop_hz=float(data.get("loop_hz") or 0.0),

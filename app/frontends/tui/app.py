@@ -376,8 +376,9 @@ class MainScreen(Screen):
         state = self._state()
         if state == "idle":
             self.app.send("engage")
-        elif state == "estop":
-            self.notify("emergency stop is active: press r to reset first", severity="warning")
+        elif state in ("estop", "fault"):
+            what = "emergency stop" if state == "estop" else "a follower fault"
+            self.notify(f"{what} is active: press r to reset first", severity="warning")
         elif state is not None:
             self.app.send("disengage")
         else:

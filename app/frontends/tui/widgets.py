@@ -30,6 +30,7 @@ STATE_LABELS = {
     "recording": "● RECORDING",
     "saving": "SAVING",
     "estop": "E-STOP",
+    "fault": "FOLLOWER FAULT",
     "closing": "CLOSING",
     "failed": "DAEMON FAILED",
     "starting": "STARTING…",
