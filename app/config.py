@@ -33,6 +33,11 @@ IDENTITY_SIGNS = (1.0, -1.0, -1.0, -1.0, -1.0, -1.0)
 MAPPING_PRESETS = ("one_to_one", "alicia_d_to_piper")
 KEYFRAME_MODES = ("reference", "constrained", "none")
 VIDEO_CODECS = ("h264", "libsvtav1", "hevc", "libaom-av1", "auto")
+# Codecs whose encoder writes every frame as a self-contained keyframe at gop 1 (checked with the
+# PyAV/FFmpeg lerobot installs). "auto" may pick a hardware encoder, where that is not known.
+ALL_INTRA_CODECS = ("h264", "libsvtav1", "hevc", "libaom-av1")
+# Longest keyframe interval accepted: 10 s at 30 Hz; reading one frame may decode up to that many.
+MAX_GOP = 300
 CAMERA_BACKENDS = ("sim", "opencv", "realsense")
 SIGTERM_ACTIONS = ("save", "discard")
 OPERATOR_STYLES = ("steady", "hesitant", "hurried")
@@ -127,6 +132,9 @@ class DatasetSettings:
     encoder_threads: int = 1
     crf: int = 23
     video_preset: str | None = None  # encoder speed preset (h264: ultrafast..veryslow); None: writer default
+    # Keyframe interval of the raw videos in frames. 1 (all-intra): the standardized copy copies the
+    # kept frames' compressed packets instead of decoding and re-encoding them.
+    gop: int = 1
 
 
 @dataclass(frozen=True)
@@ -396,6 +404,16 @@ def _optional_string(s: _Section, name: str) -> str | None:
     return value
 
 
+def _gop(s: _Section, codec: str) -> int:
+    """All-intra (1) where the codec is known to do it, else lerobot's 2."""
+    gop = s.integer("gop", 1 if codec in ALL_INTRA_CODECS else 2, lo=1, hi=MAX_GOP)
+    if gop == 1 and codec not in ALL_INTRA_CODECS:
+        raise ConfigError(f"{s.key('gop')} = 1: all-intra video is verified for {', '.join(ALL_INTRA_CODECS)}, "
+                          f"not for video_codec = {codec!r} (it may pick a hardware encoder); name one of those "
+                          "codecs or set gop >= 2")
+    return gop
+
+
 def _dataset(s: _Section, base_dir: Path) -> DatasetSettings:
     root = Path(s.string("root", "data")).expanduser()
     if not root.is_absolute():
@@ -403,13 +421,15 @@ def _dataset(s: _Section, base_dir: Path) -> DatasetSettings:
     name = s.string("name", "demo")
     if "/" in name or name in (".", ".."):
         raise ConfigError(f"{s.key('name')} = {name!r}: must be a plain directory name")
+    codec = s.string("video_codec", "h264", choices=VIDEO_CODECS)
     out = DatasetSettings(
         root=root,
         name=name,
-        video_codec=s.string("video_codec", "h264", choices=VIDEO_CODECS),
+        video_codec=codec,
         encoder_threads=s.integer("encoder_threads", 1, lo=1, hi=16),
         crf=s.integer("crf", 23, lo=0, hi=63),
         video_preset=_optional_string(s, "video_preset"),
+        gop=_gop(s, codec),
     )
     x264_presets = ("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow", "slower",
                     "veryslow")

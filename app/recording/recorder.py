@@ -51,11 +51,11 @@ class RecorderThread:
     """Owns the raw dataset writer; commands are processed strictly in order."""
 
     def __init__(self, raw_dir: Path, *, fps: int, features: dict, robot_type: str,
-                 vcodec: str, encoder_threads: int, crf: int, preset: str | None = None,
+                 vcodec: str, encoder_threads: int, crf: int, preset: str | None = None, gop: int = 1,
                  on_outcome: Callable[[EpisodeOutcome], None], max_queued_frames: int = 120):
         self.raw_dir = raw_dir
         self.writer_kwargs = dict(fps=fps, features=features, robot_type=robot_type, vcodec=vcodec,
-                                  encoder_threads=encoder_threads, crf=crf, preset=preset)
+                                  encoder_threads=encoder_threads, crf=crf, preset=preset, gop=gop)
         self.on_outcome = on_outcome
         self.frames: queue.Queue = queue.Queue(maxsize=max_queued_frames)
         self._thread = threading.Thread(target=self._run, name="raw-writer", daemon=True)

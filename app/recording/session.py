@@ -175,7 +175,8 @@ class Session:
         self.recorder = RecorderThread(
             cfg.raw_dir, fps=cfg.fps, features=self.features, robot_type=ROBOT_TYPE,
             vcodec=cfg.dataset.video_codec, encoder_threads=cfg.dataset.encoder_threads,
-            crf=cfg.dataset.crf, preset=cfg.dataset.video_preset, on_outcome=self._outcomes.put)
+            crf=cfg.dataset.crf, preset=cfg.dataset.video_preset, gop=cfg.dataset.gop,
+            on_outcome=self._outcomes.put)
         self.recorder.start()
         self.copier = StandardizedCopyWorker(
             cfg.raw_dir, cfg.isr_dir, cfg.isr, vcodec=cfg.dataset.video_codec,
