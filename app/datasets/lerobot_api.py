@@ -16,7 +16,12 @@ from __future__ import annotations
 import importlib
 import logging
 import re
+import shutil
+import tempfile
+from collections.abc import Iterable
 from pathlib import Path
+
+import numpy as np
 
 from app.datasets.errors import DatasetError, DatasetIntegrityError
 
@@ -53,6 +58,10 @@ CONTRACT: dict[str, dict[str, tuple[str, ...] | None]] = {
     },
     "lerobot.datasets.compute_stats": {
         "aggregate_stats": ("stats_list",),
+        "sample_indices": ("data_len",),
+        "auto_downsample_height_width": ("img",),
+        "DEFAULT_QUANTILES": None,
+        "RunningQuantileStats": (),  # what image_stats stands in for; the contract test compares the two
     },
     "lerobot.datasets.dataset_writer": {
         "DatasetWriter": ("meta", "root", "rgb_encoder", "depth_encoder", "encoder_threads", "batch_encoding_size",
@@ -65,9 +74,16 @@ CONTRACT: dict[str, dict[str, tuple[str, ...] | None]] = {
     },
     "lerobot.datasets.video_utils": {
         "StreamingVideoEncoder": ("fps", "rgb_encoder", "queue_maxsize", "encoder_threads"),
+        # The protocol DatasetWriter drives its encoder through, which EncodedVideoFiles also speaks.
+        "StreamingVideoEncoder.start_episode": ("video_keys", "temp_dir", "depth_video_keys"),
+        "StreamingVideoEncoder.feed_frame": ("video_key", "image"),
+        "StreamingVideoEncoder.finish_episode": (),
+        "StreamingVideoEncoder.cancel_episode": (),
+        "StreamingVideoEncoder.close": (),
     },
     "lerobot.configs": {
         "RGBEncoderConfig": ("vcodec", "crf", "preset", "g"),
+        "RGBEncoderConfig.from_video_info": ("video_info",),
     },
 }
 # Attributes of lerobot objects (set at run time, so absent from the classes) the product reads.
@@ -164,6 +180,17 @@ def rgb_encoder_config(*, vcodec: str, crf: int | None, preset, gop: int):
     return lerobot_name("lerobot.configs", "RGBEncoderConfig")(vcodec=vcodec, crf=crf, preset=preset, g=gop)
 
 
+def encoder_config_of_video(video_info: dict, *, fallback):
+    """The RGBEncoderConfig that describes videos encoded as `video_info` says (the ``video.*`` entries
+    lerobot keeps per video feature in info.json); `fallback` (a config) when lerobot cannot describe
+    that encoding (an encoder this machine lacks)."""
+    from_video_info = lerobot_name("lerobot.configs", "RGBEncoderConfig.from_video_info")
+    try:
+        return from_video_info(video_info)
+    except ValueError:
+        return fallback
+
+
 def create_metadata(*, repo_id: str, fps: int, features: dict, robot_type: str, root: Path):
     return lerobot_name("lerobot.datasets.dataset_metadata", "LeRobotDatasetMetadata").create(
         repo_id=repo_id, fps=fps, features=features, robot_type=robot_type, root=root, use_videos=True)
@@ -215,9 +242,109 @@ def append_only_metadata(repo_id: str, root: Path, newest_episode_rows):
     return cls(repo_id, root)
 
 
+class EncodedVideoFiles:
+    """Takes the place of lerobot's streaming encoder for an episode whose videos are already encoded.
+
+    lerobot's DatasetWriter drives its encoder through start_episode / feed_frame / finish_episode /
+    cancel_episode / close; at save_episode() it takes each camera's file and stats from
+    finish_episode() and moves the file in place exactly as it does the encoder's. The files are put
+    at :meth:`path` before the save. Each camera gets a temp dir of its own in the dataset root, named
+    as lerobot's encoder names its own (so repair removes what a kill leaves), because lerobot deletes
+    a file's directory once it has moved the file.
+    """
+
+    def __init__(self, root: Path, video_keys: Iterable[str]):
+        self._dirs = {key: Path(tempfile.mkdtemp(dir=root)) for key in video_keys}
+        self._stats: dict[str, dict | None] = {}
+        self.frames_fed = dict.fromkeys(self._dirs, 0)
+
+    @property
+    def video_keys(self) -> list[str]:
+        return list(self._dirs)
+
+    def path(self, video_key: str) -> Path:
+        """Where the encoded episode video of `video_key` goes."""
+        return self._dirs[video_key] / f"{video_key}.mp4"
+
+    def set_stats(self, video_key: str, stats: dict | None) -> None:
+        """The video's stats in the form lerobot's encoder reports them (see :func:`image_stats`)."""
+        self._stats[video_key] = stats
+
+    def start_episode(self, video_keys, temp_dir, depth_video_keys=None) -> None:  # noqa: ARG002 - protocol
+        if sorted(video_keys) != sorted(self._dirs):
+            raise LerobotContractError(f"lerobot asked for videos {sorted(video_keys)}, the episode has "
+                                       f"{sorted(self._dirs)}")
+
+    def feed_frame(self, video_key: str, image) -> None:  # noqa: ARG002 - a placeholder frame
+        self.frames_fed[video_key] += 1
+
+    def finish_episode(self) -> dict[str, tuple[Path, dict | None]]:
+        missing = [key for key in self._dirs if not self.path(key).is_file()]
+        if missing:
+            raise DatasetIntegrityError(f"no encoded video for {', '.join(missing)}")
+        return {key: (self.path(key), self._stats.get(key)) for key in self._dirs}
+
+    def cancel_episode(self) -> None:
+        for directory in self._dirs.values():
+            shutil.rmtree(directory, ignore_errors=True)
+
+    def close(self) -> None:
+        self.cancel_episode()  # after a save lerobot has moved the files and removed the dirs
+
+
+def image_stats(frames: Iterable[np.ndarray], frames_in_video: int) -> dict | None:
+    """Per-channel stats of RGB frames (H x W x C uint8) in the form lerobot's streaming encoder reports
+    them for a video: each frame downsampled by lerobot's rule, min / max / mean / std / count and
+    lerobot's default quantiles, in pixel units.
+
+    Computed from exact per-channel histograms of the 256 pixel values rather than lerobot's running
+    5000-bin histograms, which cost about 2 ms a frame (the same figures to within a bin; the contract
+    test compares them). `frames` may be a sample of the video's `frames_in_video` frames: the count is
+    that of all of them, so aggregation weighs the episode by its length as it does an encoded one.
+    None under 2 frames, as lerobot's encoder.
+    """
+    downsample = lerobot_name("lerobot.datasets.compute_stats", "auto_downsample_height_width")
+    quantiles = lerobot_name("lerobot.datasets.compute_stats", "DEFAULT_QUANTILES")
+    histograms = None
+    pixels_per_frame = sampled = 0
+    for frame in frames:
+        small = downsample(np.asarray(frame, dtype=np.uint8).transpose(2, 0, 1))
+        if histograms is None:
+            histograms = np.zeros((small.shape[0], 256), dtype=np.int64)
+        for channel, plane in enumerate(small):
+            histograms[channel] += np.bincount(plane.ravel(), minlength=256)
+        pixels_per_frame = small.shape[1] * small.shape[2]
+        sampled += 1
+    if histograms is None or sampled < 2 or frames_in_video < 2:
+        return None
+    values = np.arange(256, dtype=np.float64)
+    counts = histograms.sum(axis=1).astype(np.float64)
+    mean = histograms @ values / counts
+    variance = histograms @ values**2 / counts - mean**2
+    cumulative = np.cumsum(histograms, axis=1)
+    present = histograms > 0
+    stats = {
+        "min": np.argmax(present, axis=1).astype(np.float64),
+        "max": (255 - np.argmax(present[:, ::-1], axis=1)).astype(np.float64),
+        "mean": mean,
+        "std": np.sqrt(np.maximum(variance, 0.0)),
+        "count": np.array([pixels_per_frame * frames_in_video]),
+    }
+    for q in quantiles:
+        # The smallest pixel value with at least q of the pixels at or below it.
+        stats[f"q{int(q * 100):02d}"] = np.array([float(np.searchsorted(c, q * n)) for c, n in zip(cumulative, counts)])
+    return stats
+
+
+def stats_sample_positions(frames: int) -> list[int]:
+    """Which of `frames` frames lerobot's own rule samples for image stats."""
+    return [int(i) for i in lerobot_name("lerobot.datasets.compute_stats", "sample_indices")(frames)]
+
+
 class WriterSession:
     """One lerobot writer session: the dataset metadata, lerobot's DatasetWriter on it, and its
-    streaming encoder (whose queues the product watches for back-pressure and dropped frames)."""
+    streaming encoder (whose queues the product watches for back-pressure and dropped frames), or
+    the episode's already encoded video files."""
 
     def __init__(self, meta, writer, encoder):
         self.meta = meta
@@ -241,8 +368,21 @@ class WriterSession:
         """The metadata row lerobot wrote last (chunk and file indices of its files)."""
         return attribute(self.meta, "latest_episode") or {}
 
+    @property
+    def encoded_videos(self) -> EncodedVideoFiles | None:
+        return self.encoder if isinstance(self.encoder, EncodedVideoFiles) else None
+
+    def name_encoder_threads(self) -> None:
+        """Names each camera's encoder thread after its camera (lerobot leaves them Thread-N), for
+        per-thread CPU figures. lerobot starts them at an episode's first frame."""
+        if self.encoded_videos is None:
+            for key, thread in attribute(self.encoder, "_threads").items():
+                thread.name = f"video encoder {key}"
+
     def encoder_backlog(self) -> list[tuple[int, int, bool]]:
         """Per camera: (frames queued, queue size, encoder thread alive)."""
+        if self.encoded_videos is not None:
+            return []
         queues = attribute(self.encoder, "_frame_queues")
         threads = attribute(self.encoder, "_threads")
         out = []
@@ -253,14 +393,22 @@ class WriterSession:
 
     def dropped_frames(self) -> dict[str, int]:
         """Frames lerobot's encoder dropped per camera (its queue stayed full for 0.1 s)."""
+        if self.encoded_videos is not None:
+            return {}
         return {k: v for k, v in attribute(self.encoder, "_dropped_frames").items() if v}
 
 
-def open_writer(meta, *, encoder_config, encoder_threads: int | None, queue_maxsize: int) -> WriterSession:
-    """lerobot's own writer (what LeRobotDataset.create/resume wrap) on `meta`, with streaming encoding."""
+def open_writer(meta, *, encoder_config, encoder_threads: int | None, queue_maxsize: int,
+                encoded_video_keys: Iterable[str] | None = None) -> WriterSession:
+    """lerobot's own writer (what LeRobotDataset.create/resume wrap) on `meta`, with streaming encoding,
+    or, given `encoded_video_keys`, taking those videos as encoded files (:class:`EncodedVideoFiles`);
+    `encoder_config` then describes how they were encoded (lerobot records it in info.json)."""
     skip_embedding_without_images()
-    encoder = lerobot_name("lerobot.datasets.video_utils", "StreamingVideoEncoder")(
-        fps=meta.fps, rgb_encoder=encoder_config, queue_maxsize=queue_maxsize, encoder_threads=encoder_threads)
+    if encoded_video_keys is not None:
+        encoder = EncodedVideoFiles(Path(meta.root), encoded_video_keys)
+    else:
+        encoder = lerobot_name("lerobot.datasets.video_utils", "StreamingVideoEncoder")(
+            fps=meta.fps, rgb_encoder=encoder_config, queue_maxsize=queue_maxsize, encoder_threads=encoder_threads)
     writer = lerobot_name("lerobot.datasets.dataset_writer", "DatasetWriter")(
         meta=meta, root=meta.root, rgb_encoder=encoder_config, depth_encoder=None, encoder_threads=encoder_threads,
         batch_encoding_size=1, streaming_encoder=encoder, initial_frames=meta.total_frames)

@@ -16,6 +16,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pyarrow.parquet as pq
 
 from app.datasets import lerobot_api
@@ -44,6 +45,7 @@ from app.datasets.repair import (
     small_trailing_episode_files,
 )
 from app.datasets.storage import atomic_write_json, fsync_dir, fsync_file
+from app.datasets.video import decode_frames_at, packet_count
 
 logger = logging.getLogger(__name__)
 
@@ -81,6 +83,9 @@ class EpisodeDatasetWriter:
     encode). lerobot 0.6.1 silently drops a frame when a camera's encoder queue stays full for
     0.1 s, which leaves the MP4 shorter than the parquet; ``add_frame`` therefore waits for
     queue room instead (whoever calls add_frame is slowed down rather than the episode corrupted).
+    Or, with ``open(encoded_videos=...)``, the episode's videos come as files already encoded
+    (:meth:`encoded_video_path`) and frames carry no images; ``save()`` checks each file holds one
+    frame per row and takes its stats from a sample of its frames.
 
     Parameters: `fps`, `features` (see app.features), `robot_type` — checked against an
     existing dataset; `repo_id` only names the dataset (nothing is uploaded); `vcodec` (any
@@ -122,6 +127,7 @@ class EpisodeDatasetWriter:
         self._ds = None
         self._episode_index: int | None = None
         self._frames = 0
+        self._encoded_videos: dict | None = None
         self.last_repair: RepairReport | None = None
 
     # state
@@ -137,10 +143,20 @@ class EpisodeDatasetWriter:
 
     # lifecycle
 
-    def open(self) -> int:
-        """Start a writer session for one episode; returns that episode's index."""
+    @property
+    def video_feature_keys(self) -> list[str]:
+        return video_keys(self.features)
+
+    def open(self, *, encoded_videos: dict | None = None) -> int:
+        """Start a writer session for one episode; returns that episode's index.
+
+        `encoded_videos`: the episode's videos will be given as encoded files rather than frames,
+        encoded as this says (the ``video.*`` entries lerobot keeps for a video feature in
+        info.json: codec, pix_fmt, g, crf...; lerobot records them for the dataset's first episode).
+        """
         if self._ds is not None:
             raise RuntimeError("a session is already open: save() or discard() it first")
+        self._encoded_videos = dict(encoded_videos) if encoded_videos is not None else None
         try:
             key = self.root.resolve()
             if key not in _REPAIRED_THIS_PROCESS:
@@ -177,8 +193,21 @@ class EpisodeDatasetWriter:
     def _session(self, meta) -> lerobot_api.WriterSession:
         preset = self.preset if self.preset is not None else DEFAULT_PRESETS.get(self.vcodec)
         encoder = lerobot_api.rgb_encoder_config(vcodec=self.vcodec, crf=self.crf, preset=preset, gop=self.gop)
-        return lerobot_api.open_writer(meta, encoder_config=encoder, encoder_threads=self.encoder_threads,
-                                       queue_maxsize=self.encoder_queue_maxsize)
+        if self._encoded_videos is None:
+            return lerobot_api.open_writer(meta, encoder_config=encoder, encoder_threads=self.encoder_threads,
+                                           queue_maxsize=self.encoder_queue_maxsize)
+        described = lerobot_api.encoder_config_of_video(self._encoded_videos, fallback=encoder)
+        return lerobot_api.open_writer(meta, encoder_config=described, encoder_threads=self.encoder_threads,
+                                       queue_maxsize=self.encoder_queue_maxsize,
+                                       encoded_video_keys=self.video_feature_keys)
+
+    def encoded_video_path(self, key: str) -> Path:
+        """Where the open episode's encoded video of camera `key` goes (a session opened with
+        ``encoded_videos``): the file must be there, one frame per added row, when save() runs."""
+        files = self._ds.encoded_videos if self._ds is not None else None
+        if files is None:
+            raise RuntimeError("no session taking encoded videos: open(encoded_videos=...) first")
+        return files.path(key)
 
     def _check_compatible(self, info: dict) -> None:
         problems = describe_mismatch(info, fps=self.fps, features=self.features, robot_type=self.robot_type)
@@ -189,12 +218,19 @@ class EpisodeDatasetWriter:
             )
 
     def add_frame(self, frame: dict) -> None:
-        """Append one tick: every feature plus "task" (str); no timestamp/frame_index."""
+        """Append one tick: every feature plus "task" (str); no timestamp/frame_index. In a session
+        taking encoded videos, the frame has no video features."""
         if self._ds is None:
             raise RuntimeError("no open session: call open() first")
+        frame = dict(frame)  # lerobot pops "task" from the dict it is given
+        if self._ds.encoded_videos is not None:
+            given = [k for k in self.video_feature_keys if k in frame]
+            if given:
+                raise ValueError(f"this session takes its videos as encoded files; the frame has images {given}")
+            frame.update(self._image_placeholders())
         self._wait_for_encoder_room()
         try:
-            self._ds.add_frame(dict(frame))  # lerobot pops "task" from the dict it is given
+            self._ds.add_frame(frame)
         except (OSError, RuntimeError) as exc:
             if is_disk_full(exc):
                 raise DiskFullError(
@@ -202,7 +238,15 @@ class EpisodeDatasetWriter:
                     "discard() this episode and free disk space."
                 ) from exc
             raise
+        if self._frames == 0:
+            self._ds.name_encoder_threads()
         self._frames += 1
+
+    def _image_placeholders(self) -> dict:
+        """Zero-cost images of each camera's shape: what lerobot's frame check wants in place of
+        the images of an episode whose videos are files (its encoder stand-in ignores them)."""
+        return {k: np.broadcast_to(np.zeros((), np.uint8), tuple(self.features[k]["shape"]))
+                for k in self.video_feature_keys}
 
     def _wait_for_encoder_room(self) -> None:
         """Back-pressure: lerobot drops a frame when a camera's queue stays full for 0.1 s, so wait
@@ -234,6 +278,12 @@ class EpisodeDatasetWriter:
             )
         ds, index, length = self._ds, self._episode_index, self._frames
         start = time.perf_counter()
+        if ds.encoded_videos is not None:
+            try:
+                self._check_encoded_videos(ds.encoded_videos, index, length)
+            except BaseException:
+                self.discard()
+                raise
         failure: BaseException | None = None
         try:
             ds.save_episode()
@@ -270,6 +320,20 @@ class EpisodeDatasetWriter:
         return SavedEpisode(
             self.root, index, length, tuple(row["tasks"]), video_frames, time.perf_counter() - start
         )
+
+    def _check_encoded_videos(self, files: lerobot_api.EncodedVideoFiles, index: int, length: int) -> None:
+        """Each camera's file is there with one frame per row; its stats from a sample of its frames
+        (lerobot's image-stats sampling rule: ~100 frames for an episode of a few hundred)."""
+        for key in files.video_keys:
+            path = files.path(key)
+            if not path.is_file():
+                raise DatasetIntegrityError(f"episode {index} of {self.root} was not saved: no encoded video for {key}")
+            frames = packet_count(path)
+            if frames != length:
+                raise DatasetIntegrityError(f"episode {index} of {self.root} was not saved: the encoded {key} video "
+                                            f"holds {frames} frames, the episode has {length} rows")
+            sample = lerobot_api.stats_sample_positions(length)
+            files.set_stats(key, lerobot_api.image_stats(decode_frames_at(path, sample), length))
 
     def _roll_back(self, episode_index: int) -> None:
         try:

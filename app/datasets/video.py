@@ -1,0 +1,133 @@
+"""Episode videos at the level of compressed packets (PyAV only): copying kept frames without decoding.
+
+In an all-intra video (every frame a keyframe, as the recorder writes with ``gop = 1``) each frame is
+one self-contained packet, so a subset of the frames is made by copying their packets in order with
+new timestamps: no decoding, no second lossy generation, pixels identical to the source's.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from fractions import Fraction
+from pathlib import Path
+
+import av
+import numpy as np
+
+from app.datasets.errors import DatasetError, DatasetIntegrityError
+
+
+class NotAllIntraError(DatasetError):
+    """A video window holds a frame that is not a keyframe (or frames out of order), so its frames
+    cannot be copied packet by packet; they must be decoded and encoded again."""
+
+
+def _window_packets(container, stream, from_s: float, to_s: float, fps: float) -> Iterator[av.Packet]:
+    """The packets of `stream` whose presentation time lies in [from_s, to_s), in file order.
+
+    Half a frame of slack absorbs rounding of the window ends (as count_video_frames).
+    """
+    half = 0.5 / fps
+    seconds_per_tick = float(stream.time_base)  # a float: Fraction arithmetic per packet costs more than the copy
+    if from_s > half:
+        # Lands on the keyframe at or before the window (in an all-intra video: its first frame).
+        container.seek(max(0, round(from_s / seconds_per_tick) - 1), stream=stream, backward=True)
+    for packet in container.demux(stream):
+        if packet.pts is None or packet.size == 0:
+            continue
+        t = packet.pts * seconds_per_tick
+        if t < from_s - half:
+            continue
+        if t >= to_s - half:
+            return
+        yield packet
+
+
+def copy_frame_packets(src: Path, from_s: float, to_s: float, fps: int, keep: np.ndarray, dst: Path, *,
+                       window_frames: int) -> int:
+    """Write frames `keep` (sorted positions in the window [from_s, to_s) of the video `src`) to the new
+    video `dst`, each frame's compressed packet copied byte for byte, kept frame j at j / fps.
+
+    The copy takes the source stream's codec parameters (extradata, size, pixel format, colour), so
+    decoders read it as they read the source. Returns the number of packets written. Raises
+    NotAllIntraError when a frame of the window is not a keyframe (nothing usable is left at `dst`),
+    DatasetIntegrityError when the window holds other than `window_frames` frames.
+    """
+    keep = np.asarray(keep, dtype=np.int64)
+    time_base = Fraction(1, int(fps))
+    written = position = 0
+    try:
+        with av.open(str(src)) as source, av.open(str(dst), "w") as out:
+            stream = source.streams.video[0]
+            copy = out.add_stream_from_template(template=stream, opaque=True)
+            copy.time_base = time_base
+            previous_pts = None
+            for packet in _window_packets(source, stream, from_s, to_s, fps):
+                if not packet.is_keyframe:
+                    raise NotAllIntraError(f"frame {position} of the episode in {src.name} (from {from_s:.3f} s) is not "
+                                           "a keyframe: the video is not all-intra")
+                if previous_pts is not None and packet.pts <= previous_pts:
+                    raise NotAllIntraError(f"{src.name}: frame {position} of the window is stored out of order")
+                previous_pts = packet.pts
+                if written < len(keep) and keep[written] == position:
+                    packet.stream = copy
+                    packet.time_base = time_base
+                    packet.pts = packet.dts = written
+                    packet.duration = 1
+                    out.mux(packet)
+                    written += 1
+                position += 1
+    except BaseException:
+        dst.unlink(missing_ok=True)
+        raise
+    if position != window_frames:
+        dst.unlink(missing_ok=True)
+        raise DatasetIntegrityError(f"{src}: the window [{from_s:.3f}, {to_s:.3f}) s holds {position} frames, "
+                                    f"the episode has {window_frames} rows")
+    return written
+
+
+def packet_count(path: Path) -> int:
+    """Frames (non-empty packets) of the whole video `path`, without decoding."""
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        return sum(1 for p in container.demux(stream) if p.pts is not None and p.size > 0)
+
+
+def is_all_intra(path: Path) -> bool:
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        return all(p.is_keyframe for p in container.demux(stream) if p.pts is not None and p.size > 0)
+
+
+def decode_frames_at(path: Path, positions: Sequence[int]) -> Iterator[np.ndarray]:
+    """Frames number `positions` (in presentation order) of the whole video `path`, RGB uint8 H x W x 3,
+    in order. In an all-intra video only those frames' packets are decoded; otherwise every frame up
+    to the last one asked for."""
+    wanted = set(int(p) for p in positions)
+    if not wanted:
+        return
+    last = max(wanted)
+    all_intra = is_all_intra(path)
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        if not all_intra:
+            for position, frame in enumerate(container.decode(stream)):
+                if position in wanted:
+                    yield frame.to_ndarray(format="rgb24")
+                if position >= last:
+                    return
+            return
+        # Intra frames decode on their own and in file order, so every frame out is a wanted one.
+        position = 0
+        for packet in container.demux(stream):
+            if packet.pts is None or packet.size == 0:
+                continue
+            if position in wanted:
+                for frame in stream.decode(packet):
+                    yield frame.to_ndarray(format="rgb24")
+            position += 1
+            if position > last:
+                break
+        for frame in stream.decode(None):
+            yield frame.to_ndarray(format="rgb24")
