@@ -109,12 +109,16 @@ def test_copy_keeps_the_selected_rows_and_frames(raw):
     assert "source_frame_index" in info["features"] and info["fps"] == FPS and info["robot_type"] == "piper"
     meta = read_isr_meta(isr)
     assert meta["version"] == 1 and meta["source"] == "../raw"
-    assert meta["episodes"]["0"] == {
+    entry = meta["episodes"]["0"]
+    # The raw videos have lerobot's keyframe every 2 frames, so the copy's frames were re-encoded.
+    assert "frame 1 of the episode in file-000.mp4" in entry.pop("video_reason")
+    assert entry == {
         "kept": 11,
         "total": 30,
         "kept_ratio": pytest.approx(11 / 30),
         "selector": "every_nth",
         "n": 3,
+        "video": "reencode",
     }
 
     from lerobot.datasets import LeRobotDataset

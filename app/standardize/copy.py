@@ -4,6 +4,12 @@ The copy keeps a subset of the raw frames, re-timed by LeRobot to ``frame_index 
 ``source_frame_index`` and the raw ``capture_time_ns`` keep the link to the original. Per-episode
 figures go to ``meta/isr.json`` beside LeRobot's own metadata.
 
+Video, chosen per episode and recorded in meta/isr.json as ``"video"``: ``"remux"`` when every frame
+of the episode's raw videos is a keyframe (the recorder's ``gop = 1``): the kept frames' compressed
+packets are copied into the copy's own video files, so nothing is decoded or encoded and the pixels
+are the raw copy's; otherwise ``"reencode"``: the kept frames are decoded and encoded again (a
+second lossy generation), with the reason in ``"video_reason"``.
+
 Crash safety comes from :mod:`app.datasets`: each copy is one writer session, and what is still to
 do is derived from disk (raw episodes not yet committed in the copy), not from a journal.
 """
@@ -20,12 +26,13 @@ from pathlib import Path
 
 import numpy as np
 
-from app.datasets.errors import DatasetError
+from app.datasets.errors import DatasetError, DatasetIntegrityError
 from app.datasets.features import SOURCE_FRAME_INDEX_KEY, isr_features, user_features
 from app.datasets.layout import committed_episodes, read_info
 from app.datasets.reader import EpisodeData, read_episode
 from app.datasets.repair import repair_dataset
 from app.datasets.storage import atomic_write_json
+from app.datasets.video import NotAllIntraError, copy_frame_packets
 from app.datasets.writer import EpisodeDatasetWriter, SavedEpisode
 from app.standardize.errors import StandardizeOrderError
 from app.standardize.selectors import Selector, _jsonable, validated_indices
@@ -35,6 +42,11 @@ logger = logging.getLogger(__name__)
 
 ISR_META_PATH = "meta/isr.json"
 ISR_META_VERSION = 1
+
+# How the copy's videos are made ("video" of an episode in meta/isr.json), and what callers may ask for.
+REMUX = "remux"
+REENCODE = "reencode"
+VIDEO_CHOICES = ("auto", REENCODE)  # auto: remux where the raw videos allow it
 
 # ── writing the copy ────────────────────────────────────────────────────────────────────
 
@@ -80,6 +92,7 @@ def standardize_episode(
     progress: Callable[[int, int], None] | None = None,
     writer_kwargs: dict | None = None,
     copy_as: int | None = None,
+    video: str = "auto",
 ) -> StandardizedEpisode:
     """Write the frames `selector` keeps of raw episode `episode_index` to the copy at `isr_dir`.
 
@@ -87,8 +100,11 @@ def standardize_episode(
     feature of a kept frame comes from the same raw row, images from the same source frame.
     `copy_as` gives the copy another index instead (e.g. 0 in a one-episode staging dataset
     that is appended to the real copy later). `progress(frames_done, total)` is called as raw
-    frames are decoded.
+    frames are copied. `video`: "auto" copies the kept frames' packets when the raw videos are
+    all-intra and re-encodes otherwise; "reencode" always re-encodes (with `vcodec`).
     """
+    if video not in VIDEO_CHOICES:
+        raise ValueError(f"video must be one of {', '.join(VIDEO_CHOICES)}, got {video!r}")
     copy_index = episode_index if copy_as is None else copy_as
     raw_dir, isr_dir = Path(raw_dir), Path(isr_dir)
     start = time.perf_counter()
@@ -99,15 +115,23 @@ def standardize_episode(
 
     raw_info = read_info(raw_dir)
     writer = _isr_writer(raw_info, isr_dir, vcodec, **(writer_kwargs or {}))
-    next_index = writer.open()
     saved = None
     try:
-        if next_index != copy_index:
-            raise StandardizeOrderError(
-                f"{isr_dir} has {next_index} episode(s); raw episode {episode_index} can only be copied as "
-                f"episode {next_index}. Copy episodes in order (complete_pending does)."
-            )
-        saved = _copy_frames(episode, indices, writer, progress)
+        if video == "auto":
+            try:
+                _open_in_order(writer, copy_index, isr_dir, episode_index,
+                               encoded_videos=_remuxed_video_info(raw_info, episode.video_keys))
+                saved = _copy_packets(episode, indices, writer, progress)
+                info["video"] = REMUX
+            except NotAllIntraError as exc:
+                writer.discard()
+                info["video_reason"] = str(exc)
+        else:
+            info["video_reason"] = "re-encoding was asked for"
+        if saved is None:
+            _open_in_order(writer, copy_index, isr_dir, episode_index)
+            saved = _copy_frames(episode, indices, writer, progress)
+            info["video"] = REENCODE
     finally:
         if writer.is_open:
             writer.discard()
@@ -116,6 +140,52 @@ def standardize_episode(
     return StandardizedEpisode(
         episode_index, len(indices), episode.length, indices, info, saved, time.perf_counter() - start
     )
+
+
+def _open_in_order(writer: EpisodeDatasetWriter, copy_index: int, isr_dir: Path, episode_index: int,
+                   **open_kwargs) -> None:
+    next_index = writer.open(**open_kwargs)
+    if next_index != copy_index:
+        raise StandardizeOrderError(
+            f"{isr_dir} has {next_index} episode(s); raw episode {episode_index} can only be copied as "
+            f"episode {next_index}. Copy episodes in order (complete_pending does)."
+        )
+
+
+def _remuxed_video_info(raw_info: dict, video_keys: list[str]) -> dict:
+    """How the copy's videos are encoded when their packets are the raw ones: as the raw videos, each
+    frame a keyframe (lerobot records the ``video.*`` entries in info.json)."""
+    source = (raw_info["features"][video_keys[0]].get("info") or {}) if video_keys else {}
+    return {**{k: v for k, v in source.items() if k.startswith("video.")}, "video.g": 1}
+
+
+def _scalar_frame(episode: EpisodeData, i: int, scalar_keys: list[str], features: dict) -> dict:
+    frame = {k: _frame_value(episode.columns[k], i, features[k]) for k in scalar_keys}
+    frame[SOURCE_FRAME_INDEX_KEY] = np.array([i], dtype=np.int64)
+    frame["task"] = episode.task
+    return frame
+
+
+def _copy_packets(episode: EpisodeData, indices: np.ndarray, writer: EpisodeDatasetWriter, progress) -> SavedEpisode:
+    """The kept frames' compressed packets copied into the writer's video files; NotAllIntraError
+    (before anything is committed) when a raw frame is not a keyframe."""
+    for n, key in enumerate(episode.video_keys):
+        path, from_s, to_s = episode.video_files[key]
+        try:
+            written = copy_frame_packets(path, from_s, to_s, episode.fps, indices, writer.encoded_video_path(key),
+                                         window_frames=episode.length)
+        except NotAllIntraError as exc:
+            raise NotAllIntraError(f"{key}: {exc}") from None
+        if written != len(indices):
+            raise DatasetIntegrityError(f"{key} of episode {episode.episode_index} in {episode.root}: copied "
+                                        f"{written} frames, {len(indices)} are kept")
+        if progress is not None:
+            progress(episode.length * (n + 1) // len(episode.video_keys), episode.length)
+    features = user_features(episode.features)
+    scalar_keys = [k for k, ft in features.items() if ft["dtype"] != "video"]
+    for i in indices:
+        writer.add_frame(_scalar_frame(episode, int(i), scalar_keys, features))
+    return writer.save()
 
 
 def _copy_frames(episode: EpisodeData, indices: np.ndarray, writer: EpisodeDatasetWriter, progress) -> SavedEpisode:
@@ -130,10 +200,8 @@ def _copy_frames(episode: EpisodeData, indices: np.ndarray, writer: EpisodeDatas
         for i in range(last_kept + 1):  # frames after the last kept one need no decoding
             images = [next(s) for s in streams]
             if keep[i]:
-                frame = {k: _frame_value(episode.columns[k], i, features[k]) for k in scalar_keys}
+                frame = _scalar_frame(episode, i, scalar_keys, features)
                 frame.update(zip(video_keys, images, strict=True))
-                frame[SOURCE_FRAME_INDEX_KEY] = np.array([i], dtype=np.int64)
-                frame["task"] = episode.task
                 writer.add_frame(frame)
             if progress is not None:
                 progress(i + 1, episode.length)
@@ -249,6 +317,7 @@ def complete_pending(
     writer_kwargs: dict | None = None,
     on_start: Callable[[int], None] | None = None,
     on_episode: Callable[[StandardizedEpisode], None] | None = None,
+    video: str = "auto",
 ) -> list[StandardizedEpisode]:
     """Repair the copy, fix meta/isr.json, then standardize every pending raw episode in order.
 
@@ -264,7 +333,8 @@ def complete_pending(
         if on_start is not None:
             on_start(k)
         result = standardize_episode(
-            raw_dir, isr_dir, k, selector, vcodec=vcodec, progress=progress, writer_kwargs=writer_kwargs
+            raw_dir, isr_dir, k, selector, vcodec=vcodec, progress=progress, writer_kwargs=writer_kwargs,
+            video=video,
         )
         results.append(result)
         if on_episode is not None:
