@@ -63,6 +63,9 @@ def test_alicia_preset_gives_the_published_factors():
         ("isr", "keyframes", "sometimes", "allowed values are reference, constrained, none"),
         ("dataset", "video_codec", "mjpeg", "allowed values are h264"),
         ("dataset", "name", "a/b", "must be a plain directory name"),
+        ("dataset", "gop", 0, "dataset.gop = 0: must be >= 1"),
+        ("dataset", "gop", 301, "dataset.gop = 301: must be <= 300"),
+        ("dataset", "gop", 1.5, "dataset.gop = 1.5: expected an integer"),
         ("daemon", "on_sigterm", "explode", "allowed values are save, discard"),
     ],
 )
@@ -72,6 +75,24 @@ def test_bad_values_name_key_value_and_range(section, key, value, fragment):
     with pytest.raises(ConfigError) as err:
         parse_config(data)
     assert fragment in str(err.value)
+
+
+def test_raw_video_is_all_intra_by_default_where_the_codec_is_known_to_do_it():
+    assert load_config(CONFIG_DIR / "sim.toml").dataset.gop == 1
+    assert load_config(CONFIG_DIR / "piper_alicia.toml").dataset.gop == 1
+    data = _sim_data()
+    del data["dataset"]["gop"]
+    for codec in ("h264", "hevc", "libsvtav1", "libaom-av1"):
+        data["dataset"].update(video_codec=codec, video_preset="ultrafast" if codec in ("h264", "hevc") else "8")
+        assert parse_config(data).dataset.gop == 1, codec
+    data["dataset"].update(video_codec="auto", video_preset="8")
+    assert parse_config(data).dataset.gop == 2  # a hardware encoder may be picked: lerobot's default
+    data["dataset"]["gop"] = 1
+    with pytest.raises(ConfigError, match="dataset.gop = 1: all-intra video is verified for h264, libsvtav1, hevc, "
+                                          "libaom-av1, not for video_codec = 'auto'"):
+        parse_config(data)
+    data["dataset"]["gop"] = 4
+    assert parse_config(data).dataset.gop == 4
 
 
 def test_unknown_keys_are_rejected():

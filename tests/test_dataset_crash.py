@@ -59,8 +59,8 @@ def make_frame(i: int, episode: int, task: str) -> dict:
     }
 
 
-def new_writer(root) -> EpisodeDatasetWriter:
-    return EpisodeDatasetWriter(root, fps=FPS, features=build_features(("front", "wrist"), H, W))
+def new_writer(root, gop: int = 2) -> EpisodeDatasetWriter:
+    return EpisodeDatasetWriter(root, fps=FPS, features=build_features(("front", "wrist"), H, W), gop=gop)
 
 
 def record(writer: EpisodeDatasetWriter, task: str = OLD_TASK, frames: int = FRAMES):
@@ -131,6 +131,12 @@ def _install_hook(stage: str) -> None:
     elif stage == "standardize_inside_isr_save":
         _after(dataset_metadata, "write_info")
     elif stage == "standardize_before_isr_json":
+        _instead(app.standardize.copy, "_record_isr_meta", lambda *a, **k: None)
+    elif stage == "remux_after_first_camera_copied":
+        _after(app.standardize.copy, "copy_frame_packets")
+    elif stage == "remux_after_first_video_moved":
+        _after(Writer, "_save_episode_video")
+    elif stage == "remux_before_isr_json":
         _instead(app.standardize.copy, "_record_isr_meta", lambda *a, **k: None)
     else:
         raise ValueError(stage)
@@ -317,3 +323,61 @@ def test_sigkill_while_standardizing(stage, pending_after_kill, raw_and_isr, tmp
     ds = LeRobotDataset("local/isr", root=isr, video_backend="pyav")
     assert ds.num_episodes == 3 and len(ds) == 3 * 8
     assert repair_dataset(isr).actions == []
+
+
+# ── the standardized copy made by copying packets (all-intra raw videos) ────────────────
+
+
+@pytest.fixture(scope="module")
+def all_intra_pair(tmp_path_factory):
+    """All-intra raw dataset with 3 episodes; its copy (by remux) with episode 0 only."""
+    base = tmp_path_factory.mktemp("intra_pair")
+    raw, isr = base / "raw", base / "isr"
+    writer = new_writer(raw, gop=1)
+    for _ in range(3):
+        record(writer)
+    assert standardize_episode(raw, isr, 0, every_nth_selector(3)).info["video"] == "remux"
+    return base
+
+
+def _window_packets(root: Path, episode_index: int, key: str) -> list[bytes]:
+    import av
+
+    from app.datasets.layout import episode_row, video_window
+
+    info, row = read_info(root), episode_row(root, episode_index)
+    from_s, to_s = video_window(row, key)
+    with av.open(str(video_file_path(root, info, row, key))) as container:
+        stream = container.streams.video[0]
+        return [bytes(p) for p in container.demux(stream) if p.size and p.pts is not None
+                and from_s - 0.5 / FPS <= float(p.pts * stream.time_base) < to_s - 0.5 / FPS]
+
+
+@pytest.mark.parametrize(
+    ("stage", "pending_after_kill"),
+    [
+        ("remux_after_first_camera_copied", [1, 2]),
+        ("remux_after_first_video_moved", [1, 2]),
+        ("remux_before_isr_json", [2]),
+    ],
+)
+def test_sigkill_while_remuxing_leaves_nothing_half_done(stage, pending_after_kill, all_intra_pair, tmp_path,
+                                                        forkserver):
+    shutil.copytree(all_intra_pair, tmp_path / "pair")
+    raw, isr = tmp_path / "pair" / "raw", tmp_path / "pair" / "isr"
+    assert run_child(forkserver, child_standardize, str(raw), str(isr), 1, stage) == -signal.SIGKILL
+
+    assert pending_episodes(raw, isr) == pending_after_kill
+    done = complete_pending(raw, isr, every_nth_selector(3))
+    assert [d.episode_index for d in done] == pending_after_kill
+    assert_consistent(isr, 3)  # no temp dir, no unreferenced file, loads in LeRobot
+    assert repair_dataset(isr).actions == []
+
+    meta = read_isr_meta(isr)
+    assert [meta["episodes"][k]["video"] for k in ("0", "1", "2")] == ["remux"] * 3
+    assert meta["episodes"]["1"].get("recomputed", False) == (stage == "remux_before_isr_json")
+    source = read_episode(isr, 1).columns["source_frame_index"].astype(int).tolist()
+    assert source == [0, 3, 6, 9, 12, 15, 18, 19]
+    for key in ("observation.images.front", "observation.images.wrist"):
+        raw_packets = _window_packets(raw, 1, key)
+        assert _window_packets(isr, 1, key) == [raw_packets[i] for i in source]

@@ -88,3 +88,65 @@ def test_a_missing_name_is_a_hard_error_naming_it():
         session.encoder_backlog()
     with pytest.raises(lerobot_api.LerobotContractError, match="lerobot.datasets.utils.no_such_rule is missing"):
         lerobot_api.lerobot_name("lerobot.datasets.utils", "no_such_rule")
+
+
+def test_image_stats_agree_with_lerobots_streaming_encoder_statistics():
+    from lerobot.datasets.compute_stats import RunningQuantileStats, auto_downsample_height_width
+
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 256, (480, 640, 3), dtype=np.uint8) // (k + 1) for k in range(6)]
+    tracker = RunningQuantileStats()  # what lerobot's encoder thread does with every frame it encodes
+    for frame in frames:
+        small = auto_downsample_height_width(frame.transpose(2, 0, 1))
+        tracker.update(small.transpose(1, 2, 0).reshape(-1, 3))
+    expected = tracker.get_statistics()
+    ours = lerobot_api.image_stats(frames, frames_in_video=len(frames))
+    assert set(ours) == set(expected)
+    moments = ("min", "max", "mean", "std", "count")  # (lerobot's quantile dtypes vary with the data)
+    assert {k: ours[k].dtype for k in moments} == {k: expected[k].dtype for k in moments}
+    for key in ("min", "max", "mean", "std"):  # lerobot's running float32 sums against exact counts
+        np.testing.assert_allclose(ours[key], expected[key], rtol=1e-4, err_msg=key)
+    for key in set(expected) - {"min", "max", "mean", "std", "count"}:  # quantiles: within one pixel level
+        np.testing.assert_allclose(ours[key], expected[key], atol=1.0, err_msg=key)
+    np.testing.assert_array_equal(ours["count"], expected["count"])
+    # A sample stands for the whole video in the count.
+    assert lerobot_api.image_stats(frames[:2], frames_in_video=30)["count"].tolist() == [30 * 120 * 160]
+    assert lerobot_api.image_stats(frames[:1], frames_in_video=1) is None  # as lerobot's encoder
+
+
+def test_lerobots_writer_takes_encoded_videos_through_the_encoder_protocol(tmp_path):
+    import av
+
+    features = build_features(("front",), height=32, width=32)
+    meta = lerobot_api.create_metadata(repo_id="local/contract", fps=30, robot_type="piper", root=tmp_path / "ds",
+                                       features={k: {**v, "shape": tuple(v["shape"])} for k, v in features.items()})
+    encoder = lerobot_api.rgb_encoder_config(vcodec="h264", crf=30, preset="ultrafast", gop=1)
+    session = lerobot_api.open_writer(meta, encoder_config=encoder, encoder_threads=1, queue_maxsize=30,
+                                      encoded_video_keys=["observation.images.front"])
+    files = session.encoded_videos
+    try:
+        with av.open(str(files.path("observation.images.front")), "w") as out:
+            stream = out.add_stream("h264", 30, options={"g": "1"})
+            stream.width = stream.height = 32
+            stream.pix_fmt = "yuv420p"
+            for i in range(3):
+                frame = av.VideoFrame.from_ndarray(np.full((32, 32, 3), 40 * i, np.uint8), format="rgb24")
+                frame.pts = i
+                out.mux(stream.encode(frame))
+            out.mux(stream.encode())
+        files.set_stats("observation.images.front", lerobot_api.image_stats(
+            [np.full((32, 32, 3), 40 * i, np.uint8) for i in range(3)], 3))
+        for _ in range(3):
+            session.add_frame({"observation.images.front": np.zeros((32, 32, 3), np.uint8), "task": "t",
+                               "observation.state": np.zeros(7, np.float32), "action": np.zeros(7, np.float32),
+                               "observation.ee_pos": np.zeros(3, np.float32),
+                               "capture_time_ns": np.zeros(3, np.int64)})
+        assert files.frames_fed == {"observation.images.front": 3}
+        assert session.encoder_backlog() == [] and session.dropped_frames() == {}
+        session.save_episode()
+    finally:
+        session.finalize()
+    placed = tmp_path / "ds" / "videos" / "observation.images.front" / "chunk-000" / "file-000.mp4"
+    assert placed.is_file() and not [p for p in (tmp_path / "ds").iterdir() if p.name.startswith("tmp")]
+    ds_info = lerobot_api.lerobot_name("lerobot.datasets.io_utils", "load_info")(tmp_path / "ds")
+    assert ds_info["features"]["observation.images.front"]["info"]["video.g"] == 1

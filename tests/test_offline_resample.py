@@ -109,6 +109,9 @@ def test_parallel_copy_equals_the_recorders_online_copy(sim_dataset, parallel_co
 
     meta = read_isr_meta(parallel_copy)
     assert (parallel_copy / meta["source"]).resolve() == raw_dir.resolve()
+    # The recorder writes all-intra video, so both copies are the raw packets, through staging and append.
+    assert [meta["episodes"][str(k)]["video"] for k in range(3)] == ["remux"] * 3
+    assert [read_isr_meta(online)["episodes"][str(k)]["video"] for k in range(3)] == ["remux"] * 3
     assert meta["offline"]["positions"] == "observation.ee_pos[:, 0:3]"
     for k, rows in source_indices(parallel_copy).items():
         entry = meta["episodes"][str(k)]
@@ -230,6 +233,7 @@ def test_foreign_dataset_uses_fk_and_frame_times(foreign, tmp_path):
         assert entry["timestamps"] == "frame_index/fps"
         assert entry["position_key"] == "Piper FK (tcp) of observation.joints[:, 0:6] (rad)"
         assert entry["gripper"] == "observation.gripper[:, 0] / 0.07"
+        assert entry["video"] == "reencode"  # written with lerobot's keyframe every 2 frames
         episode = read_episode(foreign, k)
         expected = isr.resample(kinematics.ee_positions(episode.columns["observation.joints"].astype(np.float64)),
                                 np.arange(episode.length) / FOREIGN_FPS, params=selector.params,

@@ -69,6 +69,7 @@ def test_record_save_discard_rerecord_resume(tmp_path):
         entry = isr_meta["episodes"][str(record.episode_index)]
         assert entry["total"] == record.frames and entry["kept"] == record.isr_frames
         assert entry["keyframes"] == "constrained" and entry["params"]["d_target"] == 0.05
+        assert entry["video"] == "remux"  # the raw videos are all-intra ([dataset] gop = 1)
     timing = json.loads((config.raw_dir / "meta" / "recording.json").read_text())["episodes"]
     assert timing["0"]["ticks"] == records[0].frames and timing["0"]["save_latency_s"] < 1.0
 

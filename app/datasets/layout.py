@@ -118,10 +118,11 @@ def count_video_frames(path: Path, from_s: float, to_s: float, fps: float) -> in
     count = 0
     with av.open(str(path)) as container:
         stream = container.streams.video[0]
+        seconds_per_tick = float(stream.time_base)  # Fraction arithmetic per packet would dominate
         for packet in container.demux(stream):
             if packet.pts is None or packet.size == 0:
                 continue
-            t = float(packet.pts * stream.time_base)
+            t = packet.pts * seconds_per_tick
             if from_s - half <= t < to_s - half:
                 count += 1
     return count

@@ -323,11 +323,13 @@ def image_stats(frames: Iterable[np.ndarray], frames_in_video: int) -> dict | No
     variance = histograms @ values**2 / counts - mean**2
     cumulative = np.cumsum(histograms, axis=1)
     present = histograms > 0
+    # The dtypes lerobot's tracker gives (float32 moments of float32 pixels), so every episode's stats
+    # columns in meta/episodes have the same types, remuxed or encoded.
     stats = {
-        "min": np.argmax(present, axis=1).astype(np.float64),
-        "max": (255 - np.argmax(present[:, ::-1], axis=1)).astype(np.float64),
-        "mean": mean,
-        "std": np.sqrt(np.maximum(variance, 0.0)),
+        "min": np.argmax(present, axis=1).astype(np.float32),
+        "max": (255 - np.argmax(present[:, ::-1], axis=1)).astype(np.float32),
+        "mean": mean.astype(np.float32),
+        "std": np.sqrt(np.maximum(variance, 0.0)).astype(np.float32),
         "count": np.array([pixels_per_frame * frames_in_video]),
     }
     for q in quantiles:

@@ -87,6 +87,15 @@ def copy_frame_packets(src: Path, from_s: float, to_s: float, fps: int, keep: np
     return written
 
 
+def frame_packet(path: Path, from_s: float, to_s: float, fps: float, position: int) -> bytes | None:
+    """The compressed packet of frame `position` of the window [from_s, to_s) of `path` (None past its end)."""
+    with av.open(str(path)) as container:
+        for n, packet in enumerate(_window_packets(container, container.streams.video[0], from_s, to_s, fps)):
+            if n == position:
+                return bytes(packet)
+    return None
+
+
 def packet_count(path: Path) -> int:
     """Frames (non-empty packets) of the whole video `path`, without decoding."""
     with av.open(str(path)) as container:

@@ -151,7 +151,7 @@ def _cmd_resample(args) -> int:
         result = resample_dataset(args.src, args.dst, selector, workers=workers,
                                   vcodec=args.vcodec or config.dataset.video_codec,
                                   crf=args.crf if args.crf is not None else config.dataset.crf,
-                                  progress=progress, on_pending=on_pending)
+                                  progress=progress, on_pending=on_pending, video=args.video)
     finally:
         if bar is not None:
             bar.close()
@@ -264,8 +264,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_selection_options(res)
     res.add_argument("--workers", type=int, default=None,
                      help="worker processes, each copying one episode (default: one per two usable CPUs)")
-    res.add_argument("--vcodec", default=None, help="video codec of the copy (default: the config's)")
-    res.add_argument("--crf", type=int, default=None, help="video quality (default: the config's)")
+    res.add_argument("--video", choices=("auto", "reencode"), default="auto",
+                     help="auto (default): copy the kept frames' packets where the source videos are all-intra "
+                          "(no decoding, no quality loss; their codec is kept), re-encode the rest; reencode: "
+                          "re-encode every episode with --vcodec / --crf")
+    res.add_argument("--vcodec", default=None, help="video codec of re-encoded episodes (default: the config's)")
+    res.add_argument("--crf", type=int, default=None, help="video quality of re-encoded episodes (default: the config's)")
     res.add_argument("--no-progress", action="store_true", help="no progress bar")
     res.set_defaults(func=_cmd_resample)
 

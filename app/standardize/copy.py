@@ -32,7 +32,7 @@ from app.datasets.layout import committed_episodes, read_info
 from app.datasets.reader import EpisodeData, read_episode
 from app.datasets.repair import repair_dataset
 from app.datasets.storage import atomic_write_json
-from app.datasets.video import NotAllIntraError, copy_frame_packets
+from app.datasets.video import NotAllIntraError, copy_frame_packets, frame_packet
 from app.datasets.writer import EpisodeDatasetWriter, SavedEpisode
 from app.standardize.errors import StandardizeOrderError
 from app.standardize.selectors import Selector, _jsonable, validated_indices
@@ -262,9 +262,19 @@ def pending_episodes(raw_dir: str | Path, isr_dir: str | Path) -> list[int]:
     return list(range(done, raw))
 
 
-def _isr_source_indices(isr_dir: Path, episode_index: int) -> np.ndarray:
-    episode = read_episode(isr_dir, episode_index)
-    return np.asarray(episode.columns[SOURCE_FRAME_INDEX_KEY]).reshape(-1).astype(np.int64)
+def _source_indices(copy: EpisodeData) -> np.ndarray:
+    return np.asarray(copy.columns[SOURCE_FRAME_INDEX_KEY]).reshape(-1).astype(np.int64)
+
+
+def _video_method_on_disk(raw: EpisodeData, copy: EpisodeData, source: np.ndarray) -> str | None:
+    """How a finished copy's videos were made, from the files: remux when its first frame is byte for
+    byte the raw packet of its source frame (an encoder never reproduces a packet)."""
+    if not copy.video_keys or len(source) == 0:
+        return None
+    key = copy.video_keys[0]
+    copied = frame_packet(*copy.video_files[key], copy.fps, 0)
+    original = frame_packet(*raw.video_files[key], raw.fps, int(source[0]))
+    return REMUX if copied is not None and copied == original else REENCODE
 
 
 def _fix_isr_meta(raw_dir: Path, isr_dir: Path, selector: Selector) -> list[int]:
@@ -286,12 +296,16 @@ def _fix_isr_meta(raw_dir: Path, isr_dir: Path, selector: Selector) -> list[int]
     for episode_index in range(done):
         if str(episode_index) in meta["episodes"]:
             continue
-        stored = _isr_source_indices(isr_dir, episode_index)
+        copy = read_episode(isr_dir, episode_index)
+        stored = _source_indices(copy)
         raw_episode = read_episode(raw_dir, episode_index)
         selection = selector(raw_episode)
         info = _jsonable(dict(selection.info))
         if not np.array_equal(np.asarray(selection.indices, dtype=np.int64), stored):
             info = {"note": "the selector now keeps other frames than the stored copy; kept/total are from disk"}
+        method = _video_method_on_disk(raw_episode, copy, stored)
+        if method is not None:
+            info["video"] = method
         info["recomputed"] = True
         _record_isr_meta(isr_dir, raw_dir, episode_index, len(stored), raw_episode.length, info)
         recomputed.append(episode_index)

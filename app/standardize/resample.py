@@ -257,10 +257,10 @@ def _worker_init(parent_pid: int) -> None:
 
 
 def _standardize_into_staging(src: str, staged: str, episode_index: int, selector, vcodec: str,
-                              writer_kwargs: dict) -> StandardizedEpisode:
+                              writer_kwargs: dict, video: str = "auto") -> StandardizedEpisode:
     shutil.rmtree(staged, ignore_errors=True)
     return standardize_episode(src, staged, episode_index, selector, vcodec=vcodec, writer_kwargs=writer_kwargs,
-                               copy_as=0)
+                               copy_as=0, video=video)
 
 
 def staging_root(dst: Path) -> Path:
@@ -278,8 +278,12 @@ def resample_dataset(
     crf: int | None = 23,
     progress: Callable[[StandardizedEpisode], None] | None = None,
     on_pending: Callable[[int, int], None] | None = None,
+    video: str = "auto",
 ) -> ResampleResult:
     """Write (or complete) the standardized copy of `src` at `dst`.
+
+    `video`: "auto" copies the kept frames' packets of episodes whose videos are all-intra (their codec
+    is kept) and re-encodes the others with `vcodec` / `crf`; "reencode" re-encodes every episode.
 
     `on_pending(pending, already_done)` is called once the work is known; `progress(result)`
     after each episode is committed, in episode order. An interrupted run (killed, or failed)
@@ -314,10 +318,11 @@ def resample_dataset(
             if result.workers == 1 or len(pending) <= 1:
                 writer_kwargs = {"crf": crf}
                 for k in pending:
-                    committed(standardize_episode(src, dst, k, selector, vcodec=vcodec, writer_kwargs=writer_kwargs))
+                    committed(standardize_episode(src, dst, k, selector, vcodec=vcodec, writer_kwargs=writer_kwargs,
+                                                  video=video))
             else:
                 _run_parallel(src, dst, staging, pending, selector, result.workers, vcodec,
-                              {"crf": crf, "encoder_threads": 1}, settings, committed)
+                              {"crf": crf, "encoder_threads": 1}, settings, committed, video)
         finally:
             _compact_appended_metadata(dst, len(result.written))
             shutil.rmtree(staging, ignore_errors=True)
@@ -326,7 +331,8 @@ def resample_dataset(
 
 
 def _run_parallel(src: Path, dst: Path, staging: Path, pending: list[int], selector, workers: int, vcodec: str,
-                  writer_kwargs: dict, settings: dict, committed: Callable[[StandardizedEpisode], None]) -> None:
+                  writer_kwargs: dict, settings: dict, committed: Callable[[StandardizedEpisode], None],
+                  video: str = "auto") -> None:
     staging.mkdir(parents=True, exist_ok=True)
     # Episodes are appended in order: a slow episode holds back the ones after it, so only a
     # bounded number run ahead (this also bounds the staging disk space).
@@ -343,7 +349,7 @@ def _run_parallel(src: Path, dst: Path, staging: Path, pending: list[int], selec
                     return
                 staged = staging / f"episode-{k:06d}"
                 queue.append((k, staged, pool.submit(_standardize_into_staging, str(src), str(staged), k,
-                                                     selector, vcodec, writer_kwargs)))
+                                                     selector, vcodec, writer_kwargs, video)))
 
         fill()
         while queue:
