@@ -1,13 +1,16 @@
-"""Benchmark of `isr-teleop resample`: episodes per second with one worker and with all workers.
+"""Benchmark of `isr-teleop resample`: episodes per second with one worker and with all workers, for a
+source whose videos are all-intra (the copy copies packets: remux) and one with a keyframe every
+2 frames (the copy decodes and re-encodes).
 
-Usage:  .venv/bin/python benchmarks/bench_offline.py [--episodes 50] [--cache DIR] [--workers N]
+Usage:  .venv/bin/python benchmarks/bench_offline.py [--episodes 50] [--gops 1,2] [--cache DIR] [--workers N]
 
 The 50-episode source dataset is synthetic but shaped like a recording of the simulated rig: the
 synthetic operator's motions (cycling steady / hesitant / hurried), both cameras rendered by
-`SimCameraSource.render`, written through `EpisodeDatasetWriter` (the recorder's writer). It is
-built once and cached (default: $TMPDIR/isr-bench-offline). Each measurement runs the real command
-line (`python -m app resample`) in a fresh process on an empty destination, so process start-up
-and the lerobot/torch import of the parent and of every pool worker are counted, as a user pays them.
+`SimCameraSource.render`, written through `EpisodeDatasetWriter` (the recorder's writer) with
+keyframe interval `gop`. Each source is built once and cached (default: $TMPDIR/isr-bench-offline).
+Each measurement runs the real command line (`python -m app resample`) in a fresh process on an
+empty destination, so process start-up and the lerobot/torch import of the parent and of every pool
+worker are counted, as a user pays them.
 """
 
 from __future__ import annotations
@@ -62,8 +65,9 @@ def synthetic_episode_frames(operator, episode_index: int, cameras: dict, kinema
 
 
 def build_synthetic_source(root: Path, episodes: int, *, width: int = 640, height: int = 480,
-                           duration_scale: float = 0.3, seed: int = 0) -> Path:
-    """A raw dataset of `episodes` synthetic episodes at `root` (resumes a partial build)."""
+                           duration_scale: float = 0.3, seed: int = 0, gop: int = 2) -> Path:
+    """A raw dataset of `episodes` synthetic episodes at `root` (resumes a partial build), its videos
+    with a keyframe every `gop` frames (1: all-intra, as the recorder writes by default)."""
     from app.datasets.features import build_features
     from app.datasets.layout import episode_count
     from app.datasets.writer import EpisodeDatasetWriter
@@ -76,7 +80,7 @@ def build_synthetic_source(root: Path, episodes: int, *, width: int = 640, heigh
     cameras = {name: SimCameraSource(name, lambda: (np.zeros(6), 0.0), width=width, height=height,
                                      kinematics=kinematics) for name in CAMERAS}
     writer = EpisodeDatasetWriter(root, fps=FPS, features=build_features(CAMERAS, height, width),
-                                  encoder_threads=1, crf=23)
+                                  encoder_threads=1, crf=23, gop=gop)
     while episode_count(root) < episodes:
         index = writer.open()
         try:
@@ -86,6 +90,18 @@ def build_synthetic_source(root: Path, episodes: int, *, width: int = 640, heigh
         finally:
             writer.close()
     return root
+
+
+def copy_video_methods(dst: Path) -> str:
+    """How the copy's videos were made, over its episodes (meta/isr.json), e.g. "remux" or "reencode"."""
+    from app.standardize.copy import read_isr_meta
+
+    methods = sorted({e.get("video", "?") for e in read_isr_meta(dst)["episodes"].values()})
+    return "+".join(methods) or "?"
+
+
+def video_megabytes(root: Path) -> float:
+    return sum(p.stat().st_size for p in (root / "videos").rglob("*.mp4")) / 1e6
 
 
 def run_resample(src: Path, dst: Path, workers: int) -> tuple[float, float, str]:
@@ -111,6 +127,9 @@ def main() -> int:
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "isr-bench-offline")
     parser.add_argument("--workers", type=int, default=None, help="'all workers' count (default: usable CPUs)")
+    parser.add_argument("--gops", default="1,2",
+                        help="keyframe intervals of the sources, one source each (default 1,2: all-intra, copied "
+                             "by remux, against lerobot's 2, re-encoded)")
     parser.add_argument("--repeats", type=int, default=2, help="runs per worker count; the fastest is shown")
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = parser.parse_args()
@@ -120,43 +139,53 @@ def main() -> int:
     from app.startup import configure_process
 
     configure_process(log_level=None)
-    src = args.cache / f"source-{args.episodes}"
-    start = time.perf_counter()
-    build_synthetic_source(src, args.episodes)
-    build_s = time.perf_counter() - start
-    load_before = os.getloadavg()[0]
-    rows = committed_episodes(src)
-    frames = sum(int(r["length"]) for r in rows)
+    gops = [int(g) for g in args.gops.split(",") if g.strip()]
     all_workers = args.workers or usable_cpus()
+    sources = {}
+    for gop in gops:
+        src = args.cache / f"source-{args.episodes}-gop{gop}"
+        start = time.perf_counter()
+        build_synthetic_source(src, args.episodes, gop=gop)
+        sources[gop] = (src, time.perf_counter() - start)
+    load_before = os.getloadavg()[0]
+    rows = committed_episodes(sources[gops[0]][0])
+    frames = sum(int(r["length"]) for r in rows)
 
-    # Runs alternate (1, N, 1, N, ...) so load from other processes on a shared machine hits both
-    # alike; the fastest run of each is reported (the least disturbed one).
-    runs: dict[int, list[tuple[float, float]]] = {}
-    commands = {}
+    # Runs alternate (each source, 1 and N workers, repeated) so load from other processes on a
+    # shared machine hits all alike; the fastest run of each is reported (the least disturbed one).
+    runs: dict[tuple[int, int], list[tuple[float, float]]] = {}
+    commands, methods = {}, {}
     for _ in range(args.repeats):
-        for workers in sorted({1, all_workers}):
-            seconds, cpu, commands[workers] = run_resample(src, args.cache / f"dst-{workers}", workers)
-            runs.setdefault(workers, []).append((seconds, cpu))
+        for gop in gops:
+            for workers in sorted({1, all_workers}):
+                dst = args.cache / f"dst-gop{gop}-{workers}"
+                seconds, cpu, commands[(gop, workers)] = run_resample(sources[gop][0], dst, workers)
+                methods[(gop, workers)] = copy_video_methods(dst)
+                runs.setdefault((gop, workers), []).append((seconds, cpu))
     results = []
-    for workers, measured in runs.items():
+    for (gop, workers), measured in runs.items():
         seconds, cpu = min(measured)
         times = [t for t, _ in measured]
-        results.append({"workers": workers, "seconds": seconds, "cpu_seconds": cpu, "all_seconds": times,
-                        "episodes_per_s": len(rows) / seconds, "frames_per_s": frames / seconds,
-                        "command": commands[workers]})
+        results.append({"gop": gop, "workers": workers, "video": methods[(gop, workers)], "seconds": seconds,
+                        "cpu_seconds": cpu, "all_seconds": times, "episodes_per_s": len(rows) / seconds,
+                        "frames_per_s": frames / seconds, "source_video_mb": video_megabytes(sources[gop][0]),
+                        "command": commands[(gop, workers)]})
 
-    print(f"Source: {len(rows)} episodes, {frames} frames, 2 cameras 640x480 h264 at {FPS} fps "
-          f"({src}; built/checked in {build_s:.1f} s). Machine: nproc {os.cpu_count()}, "
-          f"usable CPUs {len(os.sched_getaffinity(0))}, load average {load_before:.2f} before and "
-          f"{os.getloadavg()[0]:.2f} after the runs.\n")
-    print("| workers | wall time (s), best run | all runs (s) | CPU time of best run (s) | episodes/s | "
-          "source frames/s | speed-up |")
-    print("|---:|---:|---|---:|---:|---:|---:|")
-    base = results[0]["seconds"]
+    built = ", ".join(f"gop {g}: {video_megabytes(src):.0f} MB of video, built/checked in {t:.1f} s"
+                      for g, (src, t) in sources.items())
+    print(f"Source: {len(rows)} episodes, {frames} frames, 2 cameras 640x480 h264 at {FPS} fps ({built}; "
+          f"{args.cache}). Machine: nproc {os.cpu_count()}, usable CPUs {len(os.sched_getaffinity(0))}, load "
+          f"average {load_before:.2f} before and {os.getloadavg()[0]:.2f} after the runs.\n")
+    print("| source gop | copy's video | workers | wall time (s), best run | all runs (s) | CPU time of best run (s) | "
+          "episodes/s | source frames/s | speed-up vs 1 worker | vs re-encode, same workers |")
+    print("|---:|---|---:|---:|---|---:|---:|---:|---:|---:|")
     for r in results:
+        one = next(x for x in results if x["gop"] == r["gop"] and x["workers"] == 1)
+        reencoded = next((x for x in results if x["workers"] == r["workers"] and x["video"] == "reencode"), None)
+        versus = f"{reencoded['seconds'] / r['seconds']:.1f}x" if reencoded is not None else "—"
         runs_text = ", ".join(f"{t:.1f}" for t in r["all_seconds"])
-        print(f"| {r['workers']} | {r['seconds']:.1f} | {runs_text} | {r['cpu_seconds']:.1f} | {r['episodes_per_s']:.2f} | "
-              f"{r['frames_per_s']:.0f} | {base / r['seconds']:.2f}x |")
+        print(f"| {r['gop']} | {r['video']} | {r['workers']} | {r['seconds']:.1f} | {runs_text} | {r['cpu_seconds']:.1f} | "
+              f"{r['episodes_per_s']:.2f} | {r['frames_per_s']:.0f} | {one['seconds'] / r['seconds']:.2f}x | {versus} |")
     print(f"\nCommand: `{results[-1]['command']}` (wall time includes process start-up and imports)")
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))

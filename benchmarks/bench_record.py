@@ -2,7 +2,7 @@
 
 Prints a Markdown report (command line, machine, one column per run and episode length).
 Usage:  .venv/bin/python benchmarks/bench_record.py [--durations 30,120,300 | --quick] [--frontends headless,tui]
-            [--estop-trials 20] [--session-s 600] [--json out.json]
+            [--gops 1,2] [--estop-trials 20] [--session-s 600] [--json out.json]
 
 Setup: the simulated rig of `config/sim.toml` (two 640x480 cameras at 30 Hz, the Alicia-D leader on a
 pty, the Piper on a python-can virtual bus). The synthetic operator keeps moving the arm (so the
@@ -23,6 +23,9 @@ Write paths:
   `--estop-trials` e-stops measure key press (TUI) or `ctl estop` (headless) -> the stop frame on
   the bus. `--session-s` adds an operator session: the synthetic operator records on its own (its
   buttons start and save episodes) with the TUI attached, and every episode is reported.
+  `--gops 1,2` runs the headless daemon once per raw keyframe interval (`[dataset] gop`): with gop 1
+  (all-intra, the default) the standardized copy copies the kept frames' packets (remux), with gop
+  2 it decodes and re-encodes them; the TUI run uses the first value.
 - **LeRobot default**: the same Session and rig do the teleoperation (the tick maps the leader to
   the follower, not recording), and a separate 30 Hz loop with absolute deadlines reads follower
   state, command and both cameras' latest frames and calls `LeRobotDataset.add_frame` per tick, on
@@ -40,7 +43,11 @@ Measured per episode:
   overwritten unread) over the episode;
 - save-to-ready: save pressed -> the writer can start the next episode (`EpisodeRecord.save_latency_s`
   for isr-teleop, `save_episode()` duration for LeRobot), and, for isr-teleop, save pressed -> the
-  copy worker reports the standardized copy of this episode done;
+  copy worker reports the standardized copy of this episode done, and how the copy's video was made
+  (`"video"` in the copy's meta/isr.json: remux or reencode);
+- raw video size per minute of episode (both cameras' files) and the CPU of the daemon's video encoder
+  threads while recording (isr-teleop: lerobot's per-camera streaming encoder threads, named after
+  their camera by the writer);
 - CPU in cores (CPU seconds / wall seconds) of the worker process and its children, while recording
   and from save to ready (LeRobot) or to copy done (isr-teleop): getrusage(RUSAGE_SELF) and
   (RUSAGE_CHILDREN, which holds reaped children such as LeRobot's encoding pool) deltas, plus
@@ -84,6 +91,20 @@ FRONTENDS = ("headless", "tui")
 RUNS = ("isr-teleop:headless", "isr-teleop:tui", "lerobot")
 RUN_TITLES = {"isr-teleop:headless": "isr-teleop headless", "isr-teleop:tui": "isr-teleop + TUI",
               "lerobot": "LeRobot default", "session": "operator session + TUI"}
+# A run of the headless daemon with another raw keyframe interval: "isr-teleop:headless@gop2".
+GOP_SUFFIX = "@gop"
+ENCODER_THREAD = "video encoder "  # app.datasets.lerobot_api.ENCODER_THREAD_PREFIX, without importing the app here
+TARGET_REMUX_COPY_S = 1.0  # save pressed -> standardized copy done, by remux, for any episode length
+
+
+def run_title(run: str) -> str:
+    base, _, gop = run.partition(GOP_SUFFIX)
+    return RUN_TITLES.get(base, base) + (f" gop {gop}" if gop else "")
+
+
+def run_gop(run: str, default: int) -> int:
+    _, _, gop = run.partition(GOP_SUFFIX)
+    return int(gop) if gop else default
 TARGET_MAX_MS = 25.0
 TARGET_ESTOP_P99_MS = 20.0
 RSS_SAMPLE_S = 0.5
@@ -459,13 +480,15 @@ class ProcessCpu:
 
 
 def _sim_config_text(workdir: Path, *, name: str, socket_path: Path, channel: str, idle_s: float,
-                     press_buttons: bool) -> str:
-    """config/sim.toml for one benchmark daemon: its own CAN channel, socket and dataset root."""
+                     press_buttons: bool, gop: int = 1) -> str:
+    """config/sim.toml for one benchmark daemon: its own CAN channel, socket and dataset root, and the
+    raw videos' keyframe interval."""
     import re
 
     text = (REPO / "config" / "sim.toml").read_text()
     values = {("follower", "channel"): f'"{channel}"', ("dataset", "root"): f'"{workdir}"',
               ("dataset", "name"): f'"{name}"', ("daemon", "socket_path"): f'"{socket_path}"',
+              ("dataset", "gop"): str(int(gop)),
               ("operator", "idle_s"): repr(float(idle_s)),
               ("operator", "press_buttons"): "true" if press_buttons else "false"}
     lines = text.splitlines()
@@ -487,7 +510,7 @@ class DaemonUnderTest:
     """`isr-teleop record --headless` as a lab runs it, optionally with the TUI attached in a terminal,
     and the benchmark's own client on the same socket (polling at 2 Hz, as a light ctl would)."""
 
-    def __init__(self, workdir: Path, *, frontend: str, idle_s: float, press_buttons: bool):
+    def __init__(self, workdir: Path, *, frontend: str, idle_s: float, press_buttons: bool, gop: int = 1):
         from app.frontends.client import DaemonClient
         from app.frontends.daemon_process import DaemonProcess, daemon_command
 
@@ -497,8 +520,10 @@ class DaemonUnderTest:
         config_path = workdir / "rig.toml"
         config_path.write_text(_sim_config_text(workdir / "data", name="bench", socket_path=self.socket_path,
                                                 channel=f"bench-can-{os.getpid()}", idle_s=idle_s,
-                                                press_buttons=press_buttons))
+                                                press_buttons=press_buttons, gop=gop))
+        self.gop = gop
         self.raw_dir = workdir / "data" / "bench" / "raw"
+        self.isr_dir = workdir / "data" / "bench" / "isr"
         self.daemon = DaemonProcess(daemon_command(config_path=config_path, root=workdir / "data", name="bench",
                                                    socket_path=self.socket_path),
                                     socket_path=self.socket_path, log_path=workdir / "daemon.log").start()
@@ -519,8 +544,25 @@ class DaemonUnderTest:
              f"{self.client.request('hello')['scheduling']['summary']}")
 
     def cpu_meter(self) -> "ProcessCpu":
+        return ProcessCpu(self.pids(), self.thread_names())
+
+    def thread_names(self) -> dict[int, str]:
+        """The daemon's Python threads by native id (its hello reply)."""
         threads = self.client.request("hello")["threads"]
-        return ProcessCpu(self.pids(), {tid: name for name, tid in threads.items() if tid})
+        return {tid: name for name, tid in threads.items() if tid}
+
+    def raw_video_bytes(self, episode_index: int) -> int:
+        """Both cameras' raw video files of one episode (each episode is a writer session of its own)."""
+        from app.datasets.features import video_keys
+        from app.datasets.layout import episode_row, read_info, video_file_path
+
+        info, row = read_info(self.raw_dir), episode_row(self.raw_dir, episode_index)
+        return sum(video_file_path(self.raw_dir, info, row, key).stat().st_size for key in video_keys(info["features"]))
+
+    def copy_video_method(self, episode_index: int) -> str | None:
+        from app.standardize.copy import read_isr_meta
+
+        return read_isr_meta(self.isr_dir)["episodes"].get(str(episode_index), {}).get("video")
 
     def pids(self) -> dict[str, int | None]:
         daemon_pid = self.daemon.pid
@@ -583,7 +625,7 @@ def run_isr_teleop(args, workdir: Path, results: list[dict]) -> None:
     """The product's write path as labs run it: the daemon process, headless or with the TUI."""
     frontend = args.frontend
     rig = DaemonUnderTest(workdir / f"isr-teleop-{frontend}", frontend=frontend, idle_s=args.operator_idle_s,
-                          press_buttons=False)
+                          press_buttons=False, gop=args.gop)
     sampler = RssSampler(pid=rig.daemon.pid)
     sampler.start()
     try:
@@ -594,12 +636,22 @@ def run_isr_teleop(args, workdir: Path, results: list[dict]) -> None:
             t_start = time.monotonic()
             rig.command("start")
             _wait(lambda: len(rig.status()["episodes"]) > count, 10, "recording to start")
+            encoders: dict[int, str] = {}
+
+            def learn_encoder_threads() -> None:
+                # They start with the episode's first frame; their names let the CPU rows single them out.
+                if not encoders:
+                    encoders.update({t: n for t, n in rig.thread_names().items() if n.startswith(ENCODER_THREAD)})
+                    cpu.thread_names.update(encoders)
+
             while time.monotonic() - t_start < duration:
                 episode = rig.status()["episodes"][-1]
                 if episode["state"] != "recording":
                     raise EpisodeAborted(f"{episode['state']} after {time.monotonic() - t_start:.1f} s: "
                                          f"{episode['message']}")
+                learn_encoder_threads()
                 time.sleep(max(0.0, min(0.5, duration - (time.monotonic() - t_start))))
+            learn_encoder_threads()
             cpu_rec = cpu.stop()
             t_save = time.monotonic()
             cpu = rig.cpu_meter()
@@ -616,6 +668,8 @@ def run_isr_teleop(args, workdir: Path, results: list[dict]) -> None:
             t_copy = time.monotonic()
             cpu_save = cpu.stop()
             timing = rig.timing(episode["episode_index"]) or {}
+            frames = timing.get("ticks") or episode["frames"]
+            encoder_cores = sum(v for k, v in cpu_rec["threads"].items() if k.startswith(ENCODER_THREAD))
             return _episode_result(
                 duration, timing, {}, _cores(cpu_rec), _cores(cpu_save),
                 rss_summary(sampler, t_start, t_save, t_copy),
@@ -624,7 +678,12 @@ def run_isr_teleop(args, workdir: Path, results: list[dict]) -> None:
                 save_to_ready_observed_s=t_ready - t_save,
                 copy_done_s=t_copy - t_save,
                 isr_kept=episode["isr_frames"], isr_total=episode["frames"],
-                episode_index=episode["episode_index"], process_cpu=cpu_rec,
+                episode_index=episode["episode_index"], process_cpu=cpu_rec, gop=rig.gop,
+                copy_video=rig.copy_video_method(episode["episode_index"]),
+                raw_video_mb_per_min=rig.raw_video_bytes(episode["episode_index"]) / 1e6 / (frames / 30 / 60),
+                encoder_cores=encoder_cores,
+                encoder_ms_per_frame=(encoder_cores * cpu_rec["wall_s"] * 1e3 / (frames * len(encoders))
+                                      if encoders else None),
             )
 
         if args.warmup_s > 0:
@@ -639,8 +698,9 @@ def run_isr_teleop(args, workdir: Path, results: list[dict]) -> None:
                 _log(f"isr-teleop {frontend}: {duration:g} s not measured: {exc}")
                 continue
             r = results[-1]
-            _log(f"isr-teleop {frontend}: {duration:g} s done: p99 {r['period_error_ms']['p99_ms']:.2f} ms, "
-                 f"max {r['period_error_ms']['max_ms']:.1f} ms, copy {r['copy_done_s']:.1f} s")
+            _log(f"isr-teleop {frontend} gop {args.gop}: {duration:g} s done: p99 {r['period_error_ms']['p99_ms']:.2f} "
+                 f"ms, max {r['period_error_ms']['max_ms']:.1f} ms, copy ({r['copy_video']}) {r['copy_done_s']:.2f} s, "
+                 f"raw video {r['raw_video_mb_per_min']:.1f} MB/min")
         if args.estop_trials:
             _log(f"isr-teleop {frontend}: {args.estop_trials} e-stops")
             results.append({"estop_latency_ms": rig.estop_latency(args.estop_trials), "duration_s": "estop"})
@@ -838,7 +898,8 @@ def worker_main(args) -> int:
     out = {"mode": args.worker, "episodes": [], "error": None}
     try:
         if args.worker.startswith("isr-teleop:"):
-            args.frontend = args.worker.split(":", 1)[1]
+            args.frontend = args.worker.split(":", 1)[1].partition(GOP_SUFFIX)[0]
+            args.gop = run_gop(args.worker, args.gops[0])
             runner = run_isr_teleop
         else:
             runner = {"lerobot": run_lerobot, "session": run_operator_session}[args.worker]
@@ -897,13 +958,12 @@ def rss_flat(episodes: list[dict]) -> tuple[bool | None, str]:
 def table(durations: list[float], runs: dict[str, dict]) -> str:
     columns = []  # (run, episode dict or None)
     for d in durations:
-        for mode in RUNS:
-            run = runs.get(mode)
-            if run is None:
+        for mode, run in runs.items():
+            if mode == "session":
                 continue
             episode = next((e for e in run["episodes"] if e["duration_s"] == d), None)
             columns.append((mode, d, episode))
-    header = "| metric | target | " + " | ".join(f"{RUN_TITLES[m]} {d:g} s" for m, d, _ in columns) + " |"
+    header = "| metric | target | " + " | ".join(f"{run_title(m)} {d:g} s" for m, d, _ in columns) + " |"
     lines = [header, "|" + "---|" * (2 + len(columns))]
 
     def row(label: str, target: str, cell):
@@ -963,8 +1023,21 @@ def table(durations: list[float], runs: dict[str, dict]) -> str:
     row("camera stats dropped, both cameras", "0", stats_dropped)
     row("save-to-ready (s)", f"< {TARGET_SAVE_TO_READY_S:g}", lambda m, e: _fmt(e["save_to_ready_s"], 2)
         + _mark(e["save_to_ready_s"] is not None and e["save_to_ready_s"] < TARGET_SAVE_TO_READY_S))
-    row("save pressed → standardized copy done (s)", "", lambda m, e: _fmt(e["copy_done_s"], 1)
-        if m.startswith("isr-teleop") else "n/a (no copy)")
+    def copy_done(m, e):
+        if not m.startswith("isr-teleop"):
+            return "n/a (no copy)"
+        remux = e.get("copy_video") == "remux"
+        return _fmt(e["copy_done_s"], 2) + (_mark(e["copy_done_s"] < TARGET_REMUX_COPY_S) if remux else "")
+
+    row("save pressed → standardized copy done (s)", f"< {TARGET_REMUX_COPY_S:g} by remux", copy_done)
+    row("standardized copy's video (meta/isr.json)", "remux at gop 1", lambda m, e: (
+        f"{e.get('copy_video') or '—'} (raw gop {e.get('gop', '—')})" if m.startswith("isr-teleop") else "n/a"))
+    row("raw video, both cameras (MB per minute)", "", lambda m, e: _fmt(e.get("raw_video_mb_per_min"), 1)
+        if m.startswith("isr-teleop") else "n/a")
+    row("lerobot's video encoder threads while recording: encode + its frame stats (cores; ms per frame "
+        "per camera)", "", lambda m, e: (
+        f"{_fmt(e.get('encoder_cores'), 3)}; {_fmt(e.get('encoder_ms_per_frame'), 2)}"
+        if m.startswith("isr-teleop") and e.get("encoder_cores") is not None else "—"))
     row("ISR frames kept / recorded", "", lambda m, e: f"{e['isr_kept']} / {e['isr_total']}"
         if e.get("isr_kept") is not None else "—")
 
@@ -1002,12 +1075,12 @@ def table(durations: list[float], runs: dict[str, dict]) -> str:
     row("peak RSS + children's private memory, recording + save (MB)", "", lambda m, e: _fmt(
         e["rss"].get("peak_with_children_mb"), 0))
     flat_cells = []
-    for mode in RUNS:
-        episodes = [e for e in (runs.get(mode) or {}).get("episodes", []) if "rss" in e or e.get("failed")]
+    for mode, run in runs.items():
+        episodes = [e for e in run.get("episodes", []) if "rss" in e or e.get("failed")]
         if episodes:
             ok, why = rss_flat(episodes)
             verdict = "unknown" if ok is None else ("flat" if ok else "NOT flat")
-            flat_cells.append(f"{RUN_TITLES[mode]}: {verdict}{_mark(ok)} ({why})")
+            flat_cells.append(f"{run_title(mode)}: {verdict}{_mark(ok)} ({why})")
     return "\n".join(lines) + "\n\nRSS flat in episode length (target): " + "; ".join(flat_cells)
 
 
@@ -1035,8 +1108,9 @@ def report(args, machine: dict, load_start, load_end, runs: dict, command: str) 
                f"operator moving (idle {args.operator_idle_s:g} s between its demonstrations, its button presses "
                f"ignored); {args.warmup_s:g} s warm-up episode per run not reported. isr-teleop: the daemon "
                "process (headless, or with the TUI attached in a terminal), h264 streaming encode in its writer "
-               "thread, ISR copy in a nice-10 child process; LeRobot default: PNG per frame (8 image-writer "
-               "threads), libsvtav1 encode in save_episode().")
+               f"thread (raw keyframe interval: gop {', '.join(map(str, args.gops))}; 1 = every frame a keyframe, "
+               "copied by packet into the standardized copy), ISR copy in a nice-10 child process; LeRobot "
+               "default: PNG per frame (8 image-writer threads), libsvtav1 encode in save_episode().")
     if args.parallel:
         out.append("")
         out.append("**--parallel: the write paths ran at the same time and competed for the CPU; "
@@ -1053,20 +1127,19 @@ def report(args, machine: dict, load_start, load_end, runs: dict, command: str) 
     for mode, run in runs.items():
         if run.get("error"):
             out.append("")
-            out.append(f"**{RUN_TITLES.get(mode, mode)} failed:** {run['error']}")
+            out.append(f"**{run_title(mode)} failed:** {run['error']}")
     return "\n".join(out)
 
 
 def estop_table(runs: dict) -> str:
     lines = []
-    for mode in RUNS:
-        trials = next((e["estop_latency_ms"] for e in (runs.get(mode) or {}).get("episodes", [])
-                       if "estop_latency_ms" in e), None)
+    for mode, run in runs.items():
+        trials = next((e["estop_latency_ms"] for e in run.get("episodes", []) if "estop_latency_ms" in e), None)
         if not trials:
             continue
         values = np.asarray(trials)
         p99 = float(np.percentile(values, 99))
-        lines.append(f"| {RUN_TITLES[mode]} | {len(values)} | {np.percentile(values, 50):.2f} | {p99:.2f}"
+        lines.append(f"| {run_title(mode)} | {len(values)} | {np.percentile(values, 50):.2f} | {p99:.2f}"
                      f"{_mark(p99 < TARGET_ESTOP_P99_MS)} | {values.max():.2f} |")
     if not lines:
         return ""
@@ -1134,6 +1207,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--frontends", default=",".join(FRONTENDS),
                    help="isr-teleop's front ends, each its own daemon run: headless (ctl only) and/or tui "
                         "(the TUI attached in a terminal); default both")
+    p.add_argument("--gops", default="1",
+                   help="raw keyframe intervals ([dataset] gop), comma-separated: one headless daemon run per "
+                        "value when more than one is given, e.g. 1,2 for remux against re-encode (default 1)")
     p.add_argument("--estop-trials", type=int, default=20,
                    help="e-stops per isr-teleop run after its episodes, key/ctl -> frame on the bus (default 20)")
     p.add_argument("--session-s", type=float, default=0.0,
@@ -1169,8 +1245,20 @@ def parse_args(argv=None) -> argparse.Namespace:
     bad = [f for f in args.frontends if f not in FRONTENDS]
     if bad:
         p.error(f"unknown front end(s) {bad}; choose from {FRONTENDS}")
-    args.runs = [run for run in RUNS if run.split(":")[0] in args.modes
-                 and (":" not in run or run.split(":")[1] in args.frontends)]
+    try:
+        args.gops = [int(g) for g in str(args.gops).split(",") if g.strip()]
+    except ValueError:
+        p.error(f"--gops: expected comma-separated integers, got {args.gops!r}")
+    if not args.gops or any(g < 1 for g in args.gops):
+        p.error("--gops: keyframe intervals must be >= 1")
+    args.runs = []
+    for run in RUNS:
+        if run.split(":")[0] not in args.modes or (":" in run and run.split(":")[1] not in args.frontends):
+            continue
+        if run == "isr-teleop:headless" and len(args.gops) > 1:
+            args.runs += [f"{run}{GOP_SUFFIX}{g}" for g in args.gops]
+        else:
+            args.runs.append(run)
     if args.session_s > 0:
         args.runs.append("session")
     return args
@@ -1181,7 +1269,8 @@ def _worker_command(args, mode: str, workdir: Path) -> list[str]:
            "--workdir", str(workdir), "--durations", ",".join(f"{d:g}" for d in args.durations),
            "--warmup-s", str(args.warmup_s), "--operator-idle-s", str(args.operator_idle_s),
            "--copy-timeout", str(args.copy_timeout), "--retries", str(args.retries),
-           "--estop-trials", str(args.estop_trials), "--session-s", str(args.session_s)]
+           "--estop-trials", str(args.estop_trials), "--session-s", str(args.session_s),
+           "--gops", ",".join(map(str, args.gops))]
 
 
 def run_workers(args, workdir: Path) -> tuple[dict[str, dict], bool]:
@@ -1258,7 +1347,8 @@ def main(argv=None) -> int:
             "command": command, "machine": machine, "loadavg_start": load_start, "loadavg_end": load_end,
             "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
             "targets": {"period_error_p99_ms": TARGET_P99_MS, "dropped_frames": 0,
-                        "save_to_ready_s": TARGET_SAVE_TO_READY_S, "rss_flat_mb": FLAT_RSS_MB},
+                        "save_to_ready_s": TARGET_SAVE_TO_READY_S, "rss_flat_mb": FLAT_RSS_MB,
+                        "remux_copy_done_s": TARGET_REMUX_COPY_S},
             "results": runs,
         }, indent=2, default=str))
     if interrupted:

@@ -26,6 +26,8 @@ def test_bench_record_runs_every_write_path_and_front_end(tmp_path):
     assert "Command: `" in proc.stdout and "nproc" in proc.stdout and "Load average" in proc.stdout
     assert "RSS flat in episode length" in proc.stdout
     assert "| isr-teleop + TUI | 2 |" in proc.stdout  # the e-stop latency table
+    assert "| standardized copy's video (meta/isr.json) | remux at gop 1 | remux (raw gop 1) |" in proc.stdout
+    assert "| raw video, both cameras (MB per minute) |" in proc.stdout
 
     report = json.loads(out.read_text())
     assert report["machine"]["nproc"] >= 1 and len(report["loadavg_start"]) == 3
@@ -44,5 +46,22 @@ def test_bench_record_runs_every_write_path_and_front_end(tmp_path):
         assert episode["copy_done_s"] >= episode["save_to_ready_s"] > 0
         assert 2 <= episode["isr_kept"] <= episode["isr_total"]
         assert episode["process_cpu"]["processes"]["daemon"] > 0
+        assert episode["gop"] == 1 and episode["copy_video"] == "remux"  # sim.toml: all-intra raw video
+        assert episode["raw_video_mb_per_min"] > 0 and episode["encoder_cores"] > 0
         assert len(estops["estop_latency_ms"]) == 2 and all(v > 0 for v in estops["estop_latency_ms"])
     assert runs["isr-teleop:tui"]["episodes"][0]["process_cpu"]["processes"]["tui"] > 0
+
+
+def test_gops_give_one_headless_daemon_run_each():
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    import bench_record
+
+    args = bench_record.parse_args(["--gops", "1,2", "--modes", "isr-teleop"])
+    assert args.runs == ["isr-teleop:headless@gop1", "isr-teleop:headless@gop2", "isr-teleop:tui"]
+    assert [bench_record.run_title(r) for r in args.runs] == ["isr-teleop headless gop 1",
+                                                               "isr-teleop headless gop 2", "isr-teleop + TUI"]
+    assert bench_record.run_gop("isr-teleop:headless@gop2", 1) == 2 and bench_record.run_gop("isr-teleop:tui", 1) == 1
+    assert bench_record.parse_args([]).runs == list(bench_record.RUNS)  # one gop: the runs as before
+    config = bench_record._sim_config_text(REPO, name="n", socket_path=REPO / "s.sock", channel="c", idle_s=1.0,
+                                           press_buttons=False, gop=2)
+    assert "\ngop = 2\n" in config

@@ -31,6 +31,8 @@ SUPPORTED_CODEBASE_VERSION = "v3.0"
 # tempfile.mkdtemp(dir=root) names of lerobot's streaming encoder (tmpXXXXXXXX): what a killed
 # writer leaves in the dataset directory.
 ENCODER_TEMP_DIR = re.compile(r"^tmp[a-z0-9_]{8}$")
+# Name of each camera's encoder thread, followed by the video key (per-thread CPU figures use it).
+ENCODER_THREAD_PREFIX = "video encoder "
 
 
 class LerobotContractError(DatasetError):
@@ -379,7 +381,7 @@ class WriterSession:
         per-thread CPU figures. lerobot starts them at an episode's first frame."""
         if self.encoded_videos is None:
             for key, thread in attribute(self.encoder, "_threads").items():
-                thread.name = f"video encoder {key}"
+                thread.name = ENCODER_THREAD_PREFIX + key
 
     def encoder_backlog(self) -> list[tuple[int, int, bool]]:
         """Per camera: (frames queued, queue size, encoder thread alive)."""
