@@ -90,7 +90,8 @@ class EpisodeDatasetWriter:
     Parameters: `fps`, `features` (see app.features), `robot_type` — checked against an
     existing dataset; `repo_id` only names the dataset (nothing is uploaded); `vcodec` (any
     lerobot RGBEncoderConfig codec), `crf`, `preset` (None: DEFAULT_PRESETS), `gop` (keyframe
-    interval, lerobot's 2 keeps random access fast for training), `encoder_threads` per
+    interval: lerobot's 2 keeps random access fast for training; 1, all-intra, lets a copy of
+    some frames copy their packets, as the recorder configures it), `encoder_threads` per
     camera, `encoder_queue_maxsize` frames buffered per camera (default 10 s worth).
     One thread uses a writer; one writer per dataset directory at a time.
     """
