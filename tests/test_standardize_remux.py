@@ -104,7 +104,7 @@ def test_every_kept_frame_is_the_raw_packet_of_its_source_frame(remuxed):
 
 
 def test_the_copy_is_a_lerobot_dataset_with_its_videos_described(remuxed):
-    raw, isr, _ = remuxed
+    _, isr, _ = remuxed
     info = read_info(isr)
     front = info["features"]["observation.images.front"]["info"]
     assert front["video.codec"] == "h264" and front["video.g"] == 1 and front["video.fps"] == FPS
@@ -228,7 +228,7 @@ def test_a_gop_2_window_is_refused_packet_by_packet(tmp_path):
 
 
 def test_the_writer_refuses_an_encoded_video_with_a_frame_missing_and_keeps_the_dataset(remuxed, tmp_path):
-    raw, isr, _ = remuxed
+    raw, _, _ = remuxed
     info, row = read_info(raw), episode_row(raw, 0)
     writer = EpisodeDatasetWriter(tmp_path / "ds", fps=FPS, features=build_features(("front", "wrist"), H, W))
     writer.open(encoded_videos={"video.codec": "h264", "video.g": 1})

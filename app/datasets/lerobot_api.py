@@ -272,12 +272,12 @@ class EncodedVideoFiles:
         """The video's stats in the form lerobot's encoder reports them (see :func:`image_stats`)."""
         self._stats[video_key] = stats
 
-    def start_episode(self, video_keys, temp_dir, depth_video_keys=None) -> None:  # noqa: ARG002 - protocol
+    def start_episode(self, video_keys, temp_dir, depth_video_keys=None) -> None:
         if sorted(video_keys) != sorted(self._dirs):
             raise LerobotContractError(f"lerobot asked for videos {sorted(video_keys)}, the episode has "
                                        f"{sorted(self._dirs)}")
 
-    def feed_frame(self, video_key: str, image) -> None:  # noqa: ARG002 - a placeholder frame
+    def feed_frame(self, video_key: str, image) -> None:  # the image is a placeholder
         self.frames_fed[video_key] += 1
 
     def finish_episode(self) -> dict[str, tuple[Path, dict | None]]:

@@ -113,7 +113,7 @@ def decode_frames_at(path: Path, positions: Sequence[int]) -> Iterator[np.ndarra
     """Frames number `positions` (in presentation order) of the whole video `path`, RGB uint8 H x W x 3,
     in order. In an all-intra video only those frames' packets are decoded; otherwise every frame up
     to the last one asked for."""
-    wanted = set(int(p) for p in positions)
+    wanted = {int(p) for p in positions}
     if not wanted:
         return
     last = max(wanted)
