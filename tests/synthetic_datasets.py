@@ -82,7 +82,7 @@ def build_synthetic_recording(dataset_dir: Path, episodes: int = 3, *, width: in
     config = load_config()
     raw, isr = dataset_dir / "raw", dataset_dir / "isr"
     build_synthetic_source(raw, episodes, width=width, height=height, duration_scale=duration_scale,
-                           preset=config.dataset.video_preset)
+                           preset=config.dataset.video_preset, gop=config.dataset.gop)
     complete_pending(raw, isr, isr_selector(config.isr, gripper_max_m=config.gripper.stroke_max_m),
                      vcodec=config.dataset.video_codec, writer_kwargs={"preset": config.dataset.video_preset})
     return dataset_dir

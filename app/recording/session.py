@@ -169,7 +169,8 @@ class Session:
         self.recorder = RecorderThread(
             cfg.raw_dir, fps=cfg.fps, features=self.features, robot_type=ROBOT_TYPE,
             vcodec=cfg.dataset.video_codec, encoder_threads=cfg.dataset.encoder_threads,
-            crf=cfg.dataset.crf, preset=cfg.dataset.video_preset, on_outcome=self._outcomes.put)
+            crf=cfg.dataset.crf, preset=cfg.dataset.video_preset, gop=cfg.dataset.gop,
+            on_outcome=self._outcomes.put)
         self.recorder.start()
         if not self._standardized_copies:
             return
