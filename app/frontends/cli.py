@@ -76,7 +76,7 @@ def _cmd_replay(args) -> int:
 
     config = _config_from(args)
     return run_replay(config, root=Path(args.root), name=args.name, episode=args.episode, copy=args.copy,
-                      dry_run=args.dry_run)
+                      pace=args.pace, dry_run=args.dry_run, assume_yes=args.yes)
 
 
 def _cmd_tui(args) -> int:
@@ -132,11 +132,11 @@ def _cmd_demo(args) -> int:
     return run_demo(config_path=args.config, root=args.root, episodes=args.episodes)
 
 
-def _position_source_from(args, features: dict):
+def _position_source_from(args, info: dict, stats: dict):
     from app.standardize.sources import parse_slice, resolve_position_source
 
     return resolve_position_source(
-        features,
+        info["features"],
         ee_feature=args.ee_feature,
         ee_columns=parse_slice(args.ee_slice) if args.ee_slice else None,
         state_feature=args.state_feature,
@@ -144,25 +144,38 @@ def _position_source_from(args, features: dict):
         joints_in_degrees=args.joints_in_degrees,
         gripper=args.gripper,
         gripper_max=args.gripper_max,
+        stats=stats,
+        robot_type=info.get("robot_type"),
+        piper_fk=args.piper_fk,
     )
 
 
-def _selector_from(args, features: dict):
+def _selector_from(args, root: Path):
+    """The selector the flags describe for the dataset at `root`; says where positions and the
+    gripper scale come from when they are not named."""
+    from app.standardize.resample import read_source_info, read_source_stats
     from app.standardize.sources import isr_settings_from_config, make_selector
 
+    info = read_source_info(root)
+    source = _position_source_from(args, info, read_source_stats(root))
+    if source.positions_from_kinematics:
+        print(f"positions: {source.describe_positions()} (the dataset has no end-effector feature; robot type "
+              f"{info.get('robot_type')!r})", file=sys.stderr)
+    if source.gripper_feature is not None and args.gripper_max is None:
+        print(f"gripper: {source.describe_gripper()} (fully open = {source.gripper_max:g}, {source.gripper_max_source})",
+              file=sys.stderr)
     settings = isr_settings_from_config(load_config(args.config), args.task)
     return make_selector(
-        settings, _position_source_from(args, features), d_target=args.d_target, lambda_vel=args.lambda_vel,
+        settings, source, d_target=args.d_target, lambda_vel=args.lambda_vel,
         lambda_acc=args.lambda_acc, keyframes=args.keyframes, gripper_threshold=args.gripper_threshold,
         use_capture_times=False if args.frame_times else None)
 
 
 def _cmd_resample(args) -> int:
-    from app.standardize.resample import default_worker_count, read_source_info, resample_dataset
+    from app.standardize.resample import default_worker_count, resample_dataset
 
     try:
-        info = read_source_info(args.src)
-        selector = _selector_from(args, info["features"])
+        selector = _selector_from(args, args.src)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -188,7 +201,7 @@ def _cmd_resample(args) -> int:
         result = resample_dataset(args.src, args.dst, selector, workers=workers,
                                   vcodec=args.vcodec or config.dataset.video_codec,
                                   crf=args.crf if args.crf is not None else config.dataset.crf,
-                                  progress=progress, on_pending=on_pending)
+                                  progress=progress, on_pending=on_pending, video=args.video)
     finally:
         if bar is not None:
             bar.close()
@@ -204,10 +217,7 @@ def _cmd_report(args) -> int:
 
     try:
         root = find_dataset(args.root)
-        from app.standardize.resample import read_source_info
-
-        info = read_source_info(root)
-        selector = _selector_from(args, info["features"])
+        selector = _selector_from(args, root)
         operators = parse_operators(args.operators) if args.operators else None
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -234,8 +244,11 @@ def _add_selection_options(p) -> None:
     g.add_argument("--joints-in-degrees", action="store_true", help="joints are in degrees (default radians)")
     g.add_argument("--gripper", default=None, metavar="FEATURE[:INDEX]|none",
                    help="gripper signal (default: the column named 'gripper' of the state feature, if any)")
-    g.add_argument("--gripper-max", type=float, default=0.07,
-                   help="gripper value when fully open, in the feature's unit (default 0.07 m, the Piper stroke)")
+    g.add_argument("--gripper-max", type=float, default=None,
+                   help="gripper value when fully open, in the feature's unit (default: the Piper's 0.07 m stroke "
+                        "when the dataset's values fit in it, else the largest value in its stats)")
+    g.add_argument("--piper-fk", action="store_true",
+                   help="use the Piper's kinematics on the joints although the dataset's robot type is not a Piper")
     i = p.add_argument_group("ISR parameters (default: the config's [isr] for its task)")
     i.add_argument("--config", type=Path, default=None, help="config with [isr] sections (default: config/sim.toml)")
     i.add_argument("--task", default=None, help="use [isr.tasks.TASK] of the config, e.g. push_t")
@@ -274,8 +287,13 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--name", required=True, help="dataset name")
     rep.add_argument("--episode", type=int, required=True)
     rep.add_argument("--copy", choices=("raw", "isr"), default="raw")
+    rep.add_argument("--pace", choices=("recorded", "dataset"), default="recorded",
+                     help="recorded: each action at its capture time, as the operator moved (default); "
+                          "dataset: at frame_index / fps (the standardized copy then plays much faster)")
     rep.add_argument("--config", type=Path, default=None, help="rig config (default: the simulated rig)")
     rep.add_argument("--dry-run", action="store_true", help="check and print without moving")
+    rep.add_argument("--yes", action="store_true",
+                     help="do not ask before playing faster than recorded on the real rig")
     rep.set_defaults(func=_cmd_replay)
 
     tui = sub.add_parser("tui", help="record episodes from the operator's terminal UI",
@@ -312,8 +330,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_selection_options(res)
     res.add_argument("--workers", type=int, default=None,
                      help="worker processes, each copying one episode (default: one per two usable CPUs)")
-    res.add_argument("--vcodec", default=None, help="video codec of the copy (default: the config's)")
-    res.add_argument("--crf", type=int, default=None, help="video quality (default: the config's)")
+    res.add_argument("--video", choices=("auto", "reencode"), default="auto",
+                     help="auto (default): copy the kept frames' packets where the source videos are all-intra "
+                          "(no decoding, no quality loss; their codec is kept), re-encode the rest; reencode: "
+                          "re-encode every episode with --vcodec / --crf")
+    res.add_argument("--vcodec", default=None, help="video codec of re-encoded episodes (default: the config's)")
+    res.add_argument("--crf", type=int, default=None, help="video quality of re-encoded episodes (default: the config's)")
     res.add_argument("--no-progress", action="store_true", help="no progress bar")
     res.set_defaults(func=_cmd_resample)
 
