@@ -53,9 +53,7 @@ class SimRigSpec:
     leader_offset_rad: tuple[float, ...] = (0.0,) * 6
     leader_protocol: str = "g3"
     can_bitrate: int = 1_000_000
-    # Scheduling of the simulated devices' threads: hardware is served before the product's
-    # background work, so they ask for SCHED_FIFO at this priority (0: never), else this niceness.
-    device_realtime_priority: int = 0
+    # Niceness of the simulated devices' threads (hardware answers whatever else the host does).
     device_nice: int = 0
     follower_start_rad: tuple[float, ...] | None = None  # the simulated arm's pose at start (None: all zero)
 
@@ -97,8 +95,6 @@ class SimRigSpec:
         need(self.leader_protocol in LEADER_PROTOCOLS, "leader_protocol", self.leader_protocol,
              f"one of {', '.join(LEADER_PROTOCOLS)}")
         need(self.can_bitrate > 0, "can_bitrate", self.can_bitrate, "> 0 bit/s")
-        need(0 <= self.device_realtime_priority <= 99, "device_realtime_priority", self.device_realtime_priority,
-             "0..99 (0: no SCHED_FIFO)")
         need(-20 <= self.device_nice <= 19, "device_nice", self.device_nice, "-20..19")
         need(self.follower_start_rad is None or (len(self.follower_start_rad) == 6
                                                  and all(math.isfinite(v) for v in self.follower_start_rad)),

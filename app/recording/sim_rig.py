@@ -40,9 +40,9 @@ def spec_for(config: RigConfig) -> SimRigSpec:
         leader_gain=tuple(config.mapping.gain),
         leader_offset_rad=tuple(config.mapping.offset_rad),
         leader_protocol="g3" if config.leader.protocol in ("auto", "g3") else "g2",
-        # Just below the recording process's critical threads: the simulated hardware answers before
-        # the product's background work, as real hardware does, but never before its control tick.
-        device_realtime_priority=max(config.timing.realtime_priority - 1, 0),
+        # As favoured as the recording process's critical threads get when SCHED_FIFO is refused, but
+        # never SCHED_FIFO: the recording process's FIFO tick waits for its GIL, held at times by a
+        # normal thread that FIFO simulators would keep off the CPU.
         device_nice=config.timing.nice,
     )
 

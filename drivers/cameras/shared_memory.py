@@ -18,6 +18,7 @@ the stream as well.
 
 from __future__ import annotations
 
+import collections
 import mmap
 import os
 import sys
@@ -33,8 +34,10 @@ from drivers.cameras.base import CameraError, SourceFrame
 from drivers.cameras.shm_layout import RingLayout, ShmLayoutError, SlotMeta
 
 _SHM_DIR = Path("/dev/shm")
-# Waiting for the next frame: sleep until it is due, then look again this often.
+# Waiting for the next frame: sleep until it can first be there (its capture time plus the shortest
+# recent delay to publication), then look again this often.
 _POLL_S = 0.0005
+_DELAY_WINDOW = 30  # frames over which the shortest capture -> publication delay is taken
 # Periods without a frame after which the reader checks that the writer's process still exists.
 _LIVENESS_PERIODS = 3.0
 TIMESTAMP_DOMAIN = "system_monotonic"
@@ -153,7 +156,8 @@ class SharedMemoryFrameSource:
         self._period_s = 0.0
         self._last_sequence = 0
         self._last_frame_number: int | None = None
-        self._last_publish_ns = 0
+        self._last_capture_ns: int | None = None
+        self._delays_ns: collections.deque[int] = collections.deque(maxlen=_DELAY_WINDOW)
         self._last_frame_at = 0.0
 
     # ------------------------------------------------------------------ FrameSource
@@ -187,7 +191,8 @@ class SharedMemoryFrameSource:
         self._period_s = 1.0 / header.fps
         self._last_sequence = header.latest  # the next frame published is the first one read
         self._last_frame_number = None
-        self._last_publish_ns = time.monotonic_ns()
+        self._last_capture_ns = None
+        self._delays_ns.clear()
         self._last_frame_at = time.monotonic()
         self.frames_skipped = 0
         self.frames_repeated = 0
@@ -260,9 +265,15 @@ class SharedMemoryFrameSource:
                 if not process_alive(self._writer_pid):
                     raise CameraError(f"camera {self.camera_name!r}: the process writing its frames "
                                       f"(pid {self._writer_pid}) is gone")
-            due_in = (self._last_publish_ns + self._period_s * 1e9 - time.monotonic_ns()) / 1e9
-            time.sleep(min(max(due_in, _POLL_S), self._period_s))
+            time.sleep(min(max(self._next_frame_due_s(), _POLL_S), self._period_s))
         return None
+
+    def _next_frame_due_s(self) -> float:
+        """Seconds until the next frame can first be published (0 when that cannot be told)."""
+        if self._last_capture_ns is None or not self._delays_ns:
+            return 0.0
+        due_ns = self._last_capture_ns + self._period_s * 1e9 + min(self._delays_ns) - _POLL_S * 1e9
+        return (due_ns - time.monotonic_ns()) / 1e9
 
     def _copy(self, buffer, layout: RingLayout, sequence: int) -> SourceFrame | None:
         index = layout.slot_of(sequence)
@@ -276,7 +287,8 @@ class SharedMemoryFrameSource:
             self.frames_skipped += meta.frame_number - self._last_frame_number - 1
         self._last_frame_number = meta.frame_number
         self._last_sequence = sequence
-        self._last_publish_ns = meta.publish_ns
+        self._last_capture_ns = meta.capture_ns
+        self._delays_ns.append(max(0, meta.publish_ns - meta.capture_ns))
         self._last_frame_at = time.monotonic()
         return SourceFrame(image=image, frame_number=meta.frame_number, device_timestamp_ms=meta.capture_ns / 1e6,
                            timestamp_domain=TIMESTAMP_DOMAIN)
