@@ -40,6 +40,10 @@ ALL_INTRA_CODECS = ("h264", "libsvtav1", "hevc", "libaom-av1")
 MAX_GOP = 300
 CAMERA_BACKENDS = ("sim", "opencv", "realsense")
 SIGTERM_ACTIONS = ("save", "discard")
+# The Piper's installation position (0x151 byte 5) and the Alicia-D error-frame layouts, as the
+# drivers name them (drivers.piper.INSTALL_POSITIONS, drivers.alicia_d codec.ErrorCodeLayout).
+INSTALLATION_POSITIONS = ("not_set", "horizontal", "left_side", "right_side")
+ERROR_CODE_LAYOUTS = ("project", "vendor_sdk")
 OPERATOR_STYLES = ("steady", "hesitant", "hurried")
 
 
@@ -56,6 +60,7 @@ class LeaderSettings:
     protocol: str = "auto"
     stale_after_s: float = 0.1
     require_deadman: bool = False
+    error_code_layout: str = "project"  # which reading of an error frame leads (both are logged)
 
 
 @dataclass(frozen=True)
@@ -67,6 +72,7 @@ class FollowerSettings:
     feedback_timeout_s: float = 0.1
     enable_timeout_s: float = 3.0
     gripper_effort_nm: float = 1.0
+    installation_position: str = "not_set"  # not_set (the arm keeps its setting) | horizontal | left_side | right_side
 
 
 @dataclass(frozen=True)
@@ -283,6 +289,7 @@ def _leader(s: _Section) -> LeaderSettings:
         protocol=s.string("protocol", "auto", choices=("auto", "g3", "legacy")),
         stale_after_s=s.number("stale_after_s", 0.1, lo=0.0, lo_open=True, hi=5.0),
         require_deadman=s.boolean("require_deadman", False),
+        error_code_layout=s.string("error_code_layout", "project", choices=ERROR_CODE_LAYOUTS),
     )
     s.check_unknown()
     return out
@@ -297,6 +304,7 @@ def _follower(s: _Section) -> FollowerSettings:
         feedback_timeout_s=s.number("feedback_timeout_s", 0.1, lo=0.0, lo_open=True, hi=5.0),
         enable_timeout_s=s.number("enable_timeout_s", 3.0, lo=0.0, lo_open=True, hi=60.0),
         gripper_effort_nm=s.number("gripper_effort_nm", 1.0, lo=0.0, hi=5.0),
+        installation_position=s.string("installation_position", "not_set", choices=INSTALLATION_POSITIONS),
     )
     s.check_unknown()
     return out

@@ -27,9 +27,9 @@ def _leader(stale=False):
     return SimpleNamespace(stats=lambda: stats, info=info)
 
 
-def _follower(estopped=False):
+def _follower(estopped=False, faults=()):
     state = SimpleNamespace(stale=False, stale_reason=None, estopped=estopped, rates_hz={0x2A5: 200.0},
-                            feedback_age_s=0.003, has_fault=False, active_faults=())
+                            feedback_age_s=0.003, has_fault=bool(faults), active_faults=tuple(faults))
     stats = SimpleNamespace(malformed_frames=0, error_frames=0, send_errors=0, bus_receive_errors=0,
                             clamped_commands=0, refused_commands=0, last_send_error=None)
     return SimpleNamespace(state=lambda: state, stats=lambda: stats, firmware="S-V1.8-8", is_connected=True)
@@ -45,8 +45,13 @@ def fake_rig(scenario: str = "idle", *, leader_stale: bool = False):
     cameras = {"front": _camera(), "wrist": _camera()}
     if scenario == "camera_fault":
         cameras["wrist"] = _camera("unplugged", "end of stream: the source returned no frame (unplugged?)")
-    return SimpleNamespace(leader=_leader(stale=leader_stale), follower=_follower(estopped=scenario == "estop"),
-                           cameras=cameras)
+    faults = ()
+    if scenario == "follower_fault":
+        from drivers.piper import FaultKind, MotorFault
+
+        faults = (MotorFault(3, FaultKind.COLLISION_PROTECTION),)
+    return SimpleNamespace(leader=_leader(stale=leader_stale),
+                           follower=_follower(estopped=scenario == "estop", faults=faults), cameras=cameras)
 
 
 def saved(number, index, frames, isr_frames):
@@ -93,6 +98,13 @@ class FakeBackend:
                                                                message="emergency stop"))
             messages = ["recording episode 2", "episode 2: emergency stop",
                         "EMERGENCY STOP: the follower is stopped; reset to continue"]
+        elif scenario == "follower_fault":
+            self.state = "fault"
+            fault = ("follower fault: motor 3: collision protection; episode aborted, the follower holds — support "
+                     "the arm, clear the cause, then reset (r)")
+            self.episodes = (saved(1, 0, 412, 63), EpisodeView(number=2, state="aborted", frames=211, duration_s=7.0,
+                                                               message="follower fault: motor 3: collision protection"))
+            messages = ["recording episode 2", fault]
         elif scenario == "camera_fault":
             self.state = "teleop"
             fault = ("camera 'wrist' is stale (frame age 0.31 s); episode aborted — check its cable and "
@@ -102,7 +114,9 @@ class FakeBackend:
             messages = ["recording episode 2", f"episode 2: {fault}"]
         for message in messages:
             self.events.append("message", message)
-        self.devices = rig_rows(fake_rig(scenario), self.config)
+        rig = fake_rig(scenario)
+        self._faults = rig.follower.state().active_faults
+        self.devices = rig_rows(rig, self.config)
 
     # ------------------------------------------------------------------ the Backend protocol
     def snapshot(self) -> Snapshot:
@@ -120,7 +134,7 @@ class FakeBackend:
             episode_elapsed_s=self.elapsed, leader_joints=leader, leader_gripper=0.42,
             leader_mapped_joints=LEADER_POSE, leader_mapped_gripper=self.mapping.follower_gripper(0.42),
             leader_age_s=0.004, follower_joints=follower, follower_gripper=0.0294 if moving else 0.07,
-            follower_age_s=0.003, command_joints=command, command_gripper=0.0294 if moving else 0.07, loop_hz=30.0,
+            follower_age_s=0.003, follower_faults=tuple(f.description for f in self._faults), command_joints=command, command_gripper=0.0294 if moving else 0.07, loop_hz=30.0,
             period_error_p99_ms=0.9, overruns=0, saved_episodes=sum(e.state == "saved" for e in self.episodes),
             isr_pending=pending, isr_progress=self.isr_progress, episodes=self.episodes,
             messages=tuple(e.text for e in self.events.since(0)[0]), devices=self.devices,

@@ -131,3 +131,26 @@ def test_overrides(tmp_path: Path):
     assert config.raw_dir == tmp_path / "run7" / "raw"
     with pytest.raises(ConfigError, match="plain directory name"):
         with_overrides(config, name="../x")
+
+
+def test_the_drivers_name_the_same_installation_positions_and_error_layouts():
+    from typing import get_args
+
+    from app.config import ERROR_CODE_LAYOUTS, INSTALLATION_POSITIONS
+    from drivers.alicia_d import codec as alicia_codec
+    from drivers.piper import INSTALL_POSITIONS
+
+    assert set(INSTALLATION_POSITIONS) == set(INSTALL_POSITIONS)
+    assert set(ERROR_CODE_LAYOUTS) == set(get_args(alicia_codec.ErrorCodeLayout))
+
+
+def test_installation_position_and_error_layout_are_validated(tmp_path):
+    data = _sim_data()
+    data["follower"]["installation_position"] = "ceiling"
+    with pytest.raises(ConfigError, match=r"follower.installation_position = 'ceiling': allowed values are not_set, "
+                                          r"horizontal, left_side, right_side"):
+        parse_config(data)
+    data = _sim_data()
+    data["leader"]["error_code_layout"] = "guess"
+    with pytest.raises(ConfigError, match="leader.error_code_layout"):
+        parse_config(data)

@@ -130,3 +130,38 @@ def test_resume_refuses_a_different_rig(tmp_path):
     one_camera = replace(config, cameras=config.cameras[:1])
     with pytest.raises(DatasetMismatchError, match="observation.images.wrist"):
         Session(one_camera).open_writers()
+
+
+def test_a_follower_fault_aborts_the_episode_naming_motor_and_fault_and_holds_until_reset(tmp_path):
+    config = sim_config(tmp_path)
+    session = Session(config, standardized_copies=False)
+    try:
+        _run(session)
+        session.command("start")
+        record_frames(session, 10)
+        arm = session.rig.sim.follower
+        arm.inject("motor_fault", motor=3, fault="collision protection")
+        wait_until(lambda: session.state == SessionState.FAULT, 10, what="the fault state")
+        record = session.episodes[-1]
+        assert record.state == "aborted" and "motor 3: collision protection" in record.message
+        assert any("motor 3: collision protection" in m and "reset" in m for m in session.messages)
+        snapshot = session.snapshot()
+        assert snapshot.follower_faults == ("motor 3: collision protection",)
+        assert any(a.startswith("FOLLOWER FAULT") for a in snapshot.alerts)
+        held = session.last_command.copy()
+        session.command("start")  # refused while the fault is active
+        wait_until(lambda: any("ignored: the follower reports a fault" in m for m in session.messages), 5,
+                   what="the refusal")
+        assert np.array_equal(session.last_command, held) and len(session.episodes) == 1
+
+        session.command("reset")  # the fault persists: still held
+        wait_until(lambda: any("still reports a fault" in m for m in session.messages), 10, what="the persisting fault")
+        assert session.state == SessionState.FAULT
+        arm.inject("clear")  # the cause is gone once the arm reports so
+        wait_until(lambda: not session.rig.follower.state().has_fault, 5, what="the arm's report without the fault")
+        session.command("reset")
+        wait_until(lambda: session.state == SessionState.IDLE, 10, what="the recovery")
+        session.command("engage")
+        wait_until(lambda: session.state == SessionState.TELEOP, 20, what="engaged again")
+    finally:
+        session.close(wait_for_copies=False)

@@ -99,7 +99,7 @@ async def attached(pilot) -> None:
 
 
 # --------------------------------------------------------------------------- snapshots
-@pytest.mark.parametrize("scenario", ["idle", "recording", "saved", "estop", "camera_fault"])
+@pytest.mark.parametrize("scenario", ["idle", "recording", "saved", "estop", "camera_fault", "follower_fault"])
 def test_main_screen_snapshot(snap_compare, tmp_path, scenario):
     daemon = FakeDaemon(tmp_path / "fake.sock", scenario).__enter__()
     app = attached_app(daemon)

@@ -110,7 +110,8 @@ class Rig:
                 leader_port = self.sim.leader.port if cfg.simulated else cfg.leader.port
                 self.leader = AliciaD(AliciaDConfig(port=leader_port, baudrate=cfg.leader.baudrate,
                                                     poll_hz=cfg.leader.poll_hz,
-                                                    protocol=cfg.leader.protocol))
+                                                    protocol=cfg.leader.protocol,
+                                                    error_code_layout=cfg.leader.error_code_layout))
                 self.leader.connect()
             self.follower = Piper(PiperConfig(
                 interface=cfg.follower.interface, channel=cfg.follower.channel,
@@ -119,6 +120,7 @@ class Rig:
                 enable_timeout_s=cfg.follower.enable_timeout_s,
                 gripper_effort_nm=cfg.follower.gripper_effort_nm,
                 gripper_max_m=cfg.gripper.stroke_max_m,
+                installation_position=cfg.follower.installation_position,
             ))
             self.follower.connect()
             self.follower.enable()
