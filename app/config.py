@@ -85,6 +85,10 @@ class CameraSettings:
     device: str | int | None = None
     serial: str | None = None
     stale_after_s: float = 0.25
+    file: Path | None = None  # realsense: a recording (.bag/.db3) played through the camera's pipeline
+    depth: bool = False  # realsense: record the depth stream too, aligned to colour (millimetres)
+    frame_timeout_s: float = 1.0  # no frame for this long ends the stream (the camera reconnects)
+    pace_files: bool = True  # a recording or video file plays at its recorded rate, as a camera would
 
 
 @dataclass(frozen=True)
@@ -310,7 +314,7 @@ def _follower(s: _Section) -> FollowerSettings:
     return out
 
 
-def _camera(s: _Section) -> CameraSettings:
+def _camera(s: _Section, base_dir: Path) -> CameraSettings:
     backend = s.string("backend", "sim", choices=CAMERA_BACKENDS)
     device = s._get("device", None)
     if device is not None and (isinstance(device, bool) or not isinstance(device, (str, int))):
@@ -318,8 +322,19 @@ def _camera(s: _Section) -> CameraSettings:
     serial = s._get("serial", None)
     if serial is not None and not isinstance(serial, str):
         raise ConfigError(f"{s.key('serial')} = {serial!r}: expected the serial number as a string")
-    if backend == "realsense" and not serial:
-        raise ConfigError(f"{s.key('serial')} is required when backend = \"realsense\"")
+    recording = _optional_string(s, "file")
+    if recording is not None and backend != "realsense":
+        raise ConfigError(f"{s.key('file')} = {recording!r}: only the realsense backend plays recordings; an opencv "
+                          "camera reads a video file through `device`")
+    if backend == "realsense" and not serial and recording is None:
+        raise ConfigError(f"{s.key('serial')} is required when backend = \"realsense\" (or `file`, a recording)")
+    file_path = None
+    if recording is not None:
+        # Relative to the config file, so a rig's recordings can sit beside its config.
+        file_path = Path(recording).expanduser()
+        file_path = file_path if file_path.is_absolute() else (base_dir / file_path).resolve()
+        if not file_path.is_file():
+            raise ConfigError(f"{s.key('file')} = {recording!r}: no such recording ({file_path})")
     if backend == "opencv" and device is None:
         raise ConfigError(f"{s.key('device')} is required when backend = \"opencv\"")
     out = CameraSettings(
@@ -331,7 +346,13 @@ def _camera(s: _Section) -> CameraSettings:
         device=device,
         serial=serial,
         stale_after_s=s.number("stale_after_s", 0.25, lo=0.0, lo_open=True, hi=10.0),
+        file=file_path,
+        depth=s.boolean("depth", False),
+        frame_timeout_s=s.number("frame_timeout_s", 1.0, lo=0.0, lo_open=True, hi=60.0),
+        pace_files=s.boolean("pace_files", True),
     )
+    if out.depth and backend != "realsense":
+        raise ConfigError(f"{s.key('depth')} = true: only the realsense backend has a depth stream")
     if "/" in out.name or "." in out.name:
         raise ConfigError(f"{s.key('name')} = {out.name!r}: must not contain '/' or '.'")
     s.check_unknown()
@@ -517,7 +538,7 @@ def parse_config(data: dict, source: Path = DEFAULT_CONFIG, *, base_dir: Path | 
     cams_raw = top._get("cameras", [])
     if not isinstance(cams_raw, list):
         raise ConfigError("[[cameras]] must be an array of tables")
-    cameras = tuple(_camera(_Section(c, f"cameras[{i}]")) for i, c in enumerate(cams_raw))
+    cameras = tuple(_camera(_Section(c, f"cameras[{i}]"), source.parent) for i, c in enumerate(cams_raw))
     names = [c.name for c in cameras]
     if len(set(names)) != len(names):
         raise ConfigError(f"cameras: names must be unique, got {names}")

@@ -27,14 +27,29 @@ GRIPPER_STATE_COLUMN = JOINT_NAMES.index("gripper")
 TICK_TIME_COLUMN = 0
 
 
+DEPTH_SUFFIX = "_depth"
+
+
 def image_key(camera_name: str) -> str:
     return IMAGE_KEY_PREFIX + camera_name
+
+
+def depth_key(camera_name: str) -> str:
+    """The depth stream of a camera (millimetres, aligned to its colour image), LeRobot's naming."""
+    return IMAGE_KEY_PREFIX + camera_name + DEPTH_SUFFIX
+
+
+def depth_keys(features: dict) -> list[str]:
+    """Video features that hold depth maps (LeRobot's ``info.is_depth_map``)."""
+    return [k for k, ft in features.items() if ft.get("dtype") == "video" and (ft.get("info") or {}).get("is_depth_map")]
 
 
 def build_features(
     camera_names: tuple[str, ...] | list[str] = ("front", "wrist"),
     height: int = 480,
     width: int = 640,
+    *,
+    depth_cameras: tuple[str, ...] | list[str] = (),
 ) -> dict:
     """Features of the raw dataset: one row per control tick."""
     camera_names = tuple(camera_names)
@@ -55,6 +70,15 @@ def build_features(
             "dtype": "video",
             "shape": (height, width, 3),
             "names": ["height", "width", "channels"],
+        }
+    for name in depth_cameras:
+        if name not in camera_names:
+            raise ValueError(f"depth camera {name!r} is not one of the cameras {camera_names}")
+        features[depth_key(name)] = {
+            "dtype": "video",
+            "shape": (height, width, 1),
+            "names": ["height", "width", "channels"],
+            "info": {"is_depth_map": True},
         }
     features[EE_POS_KEY] = {"dtype": "float32", "shape": (len(EE_POS_NAMES),), "names": list(EE_POS_NAMES)}
     features[CAPTURE_TIME_KEY] = {
@@ -91,6 +115,8 @@ def user_features(features: dict) -> dict:
             "shape": tuple(ft["shape"]),
             "names": list(names) if isinstance(names, (list, tuple)) else names,
         }
+        if (ft.get("info") or {}).get("is_depth_map"):
+            out[key]["info"] = {"is_depth_map": True}  # a declaration, not video info: the encoder depends on it
     return out
 
 

@@ -75,7 +75,7 @@ CONTRACT: dict[str, dict[str, tuple[str, ...] | None]] = {
         "embed_images": ("dataset",),
     },
     "lerobot.datasets.video_utils": {
-        "StreamingVideoEncoder": ("fps", "rgb_encoder", "queue_maxsize", "encoder_threads"),
+        "StreamingVideoEncoder": ("fps", "rgb_encoder", "queue_maxsize", "encoder_threads", "depth_encoder"),
         # The protocol DatasetWriter drives its encoder through, which EncodedVideoFiles also speaks.
         "StreamingVideoEncoder.start_episode": ("video_keys", "temp_dir", "depth_video_keys"),
         "StreamingVideoEncoder.feed_frame": ("video_key", "image"),
@@ -85,6 +85,7 @@ CONTRACT: dict[str, dict[str, tuple[str, ...] | None]] = {
     },
     "lerobot.configs": {
         "RGBEncoderConfig": ("vcodec", "crf", "preset", "g"),
+        "DepthEncoderConfig": ("g",),
         "RGBEncoderConfig.from_video_info": ("video_info",),
     },
 }
@@ -180,6 +181,12 @@ def skip_embedding_without_images() -> None:
 
 def rgb_encoder_config(*, vcodec: str, crf: int | None, preset, gop: int):
     return lerobot_name("lerobot.configs", "RGBEncoderConfig")(vcodec=vcodec, crf=crf, preset=preset, g=gop)
+
+
+def depth_encoder_config(*, gop: int):
+    """lerobot's depth encoder (12-bit, lossless HEVC of its quantized depth) with a keyframe every `gop`
+    frames, so an all-intra depth stream is copied packet by packet like the colour ones."""
+    return lerobot_name("lerobot.configs", "DepthEncoderConfig")(g=gop)
 
 
 def encoder_config_of_video(video_info: dict, *, fallback):
@@ -403,7 +410,7 @@ class WriterSession:
 
 
 def open_writer(meta, *, encoder_config, encoder_threads: int | None, queue_maxsize: int,
-                encoded_video_keys: Iterable[str] | None = None) -> WriterSession:
+                encoded_video_keys: Iterable[str] | None = None, depth_config=None) -> WriterSession:
     """lerobot's own writer (what LeRobotDataset.create/resume wrap) on `meta`, with streaming encoding,
     or, given `encoded_video_keys`, taking those videos as encoded files (:class:`EncodedVideoFiles`);
     `encoder_config` then describes how they were encoded (lerobot records it in info.json)."""
@@ -412,9 +419,11 @@ def open_writer(meta, *, encoder_config, encoder_threads: int | None, queue_maxs
         encoder = EncodedVideoFiles(Path(meta.root), encoded_video_keys)
     else:
         encoder = lerobot_name("lerobot.datasets.video_utils", "StreamingVideoEncoder")(
-            fps=meta.fps, rgb_encoder=encoder_config, queue_maxsize=queue_maxsize, encoder_threads=encoder_threads)
+            fps=meta.fps, rgb_encoder=encoder_config, queue_maxsize=queue_maxsize, encoder_threads=encoder_threads,
+            depth_encoder=depth_config)
     writer = lerobot_name("lerobot.datasets.dataset_writer", "DatasetWriter")(
-        meta=meta, root=meta.root, rgb_encoder=encoder_config, depth_encoder=None, encoder_threads=encoder_threads,
+        meta=meta, root=meta.root, rgb_encoder=encoder_config, depth_encoder=depth_config,
+        encoder_threads=encoder_threads,
         batch_encoding_size=1, streaming_encoder=encoder, initial_frames=meta.total_frames)
     # The writer must hand frames to the encoder given here: what back-pressure and the drop check watch.
     if attribute(writer, "_streaming_encoder") is not encoder:

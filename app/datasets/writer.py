@@ -21,7 +21,7 @@ import pyarrow.parquet as pq
 
 from app.datasets import lerobot_api
 from app.datasets.errors import DatasetIntegrityError, DatasetMismatchError, DiskFullError, is_disk_full
-from app.datasets.features import ROBOT_TYPE, user_features, video_keys
+from app.datasets.features import ROBOT_TYPE, depth_keys, user_features, video_keys
 from app.datasets.layout import (
     EPISODES_DIR,
     INFO_BACKUP_PATH,
@@ -194,9 +194,10 @@ class EpisodeDatasetWriter:
     def _session(self, meta) -> lerobot_api.WriterSession:
         preset = self.preset if self.preset is not None else DEFAULT_PRESETS.get(self.vcodec)
         encoder = lerobot_api.rgb_encoder_config(vcodec=self.vcodec, crf=self.crf, preset=preset, gop=self.gop)
+        depth = lerobot_api.depth_encoder_config(gop=self.gop) if depth_keys(self.features) else None
         if self._encoded_videos is None:
             return lerobot_api.open_writer(meta, encoder_config=encoder, encoder_threads=self.encoder_threads,
-                                           queue_maxsize=self.encoder_queue_maxsize)
+                                           queue_maxsize=self.encoder_queue_maxsize, depth_config=depth)
         described = lerobot_api.encoder_config_of_video(self._encoded_videos, fallback=encoder)
         return lerobot_api.open_writer(meta, encoder_config=described, encoder_threads=self.encoder_threads,
                                        queue_maxsize=self.encoder_queue_maxsize,

@@ -89,6 +89,13 @@ def _cmd_tui(args) -> int:
     return run_tui(socket_path=config.daemon.socket_path, attach=False, config=config, config_path=args.config)
 
 
+def _cmd_devices(args) -> int:
+    from app.frontends.devices import run_devices
+
+    return run_devices(load_config(args.config), as_json=args.json, do_probe=not args.no_probe,
+                       timeout_s=args.timeout)
+
+
 def _cmd_demo(args) -> int:
     from app.frontends.demo import run_demo
 
@@ -267,6 +274,19 @@ def build_parser() -> argparse.ArgumentParser:
     tui.add_argument("--attach", action="store_true",
                      help="only attach to a running daemon (e.g. under systemd); quitting leaves it running")
     tui.set_defaults(func=_cmd_tui)
+
+    dev = sub.add_parser("devices", help="list cameras, serial ports and CAN interfaces, and which is the rig's",
+                         description="Lists RealSense cameras (serial, model, firmware, USB link), serial ports "
+                                     "(USB ids; which answers as an Alicia-D) and CAN interfaces (state, bitrate; "
+                                     "whether a Piper answers), probing read-only, and prints the config lines that "
+                                     "select them. On the simulated rig (the default config) it shows the "
+                                     "simulated devices too.")
+    dev.add_argument("--config", type=Path, default=None,
+                     help="rig config (default: config/sim.toml; give config/piper_alicia.toml on the real rig)")
+    dev.add_argument("--json", action="store_true", help="machine-readable output")
+    dev.add_argument("--no-probe", action="store_true", help="only list; send nothing to any device")
+    dev.add_argument("--timeout", type=float, default=0.5, help="seconds to wait for each device's answer")
+    dev.set_defaults(func=_cmd_devices)
 
     demo = sub.add_parser("demo", help="record three simulated episodes and print what was written")
     demo.add_argument("--config", type=Path, default=None)

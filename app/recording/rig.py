@@ -127,7 +127,9 @@ class Rig:
             for cam in ([] if follower_only else cfg.cameras):
                 camera = Camera(CameraConfig(name=cam.name, backend=cam.backend, width=cam.width,
                                              height=cam.height, fps=cam.fps, device=cam.device,
-                                             serial=cam.serial),
+                                             serial=cam.serial, file=None if cam.file is None else str(cam.file),
+                                             depth=cam.depth, frame_timeout_s=cam.frame_timeout_s,
+                                             pace_files=cam.pace_files),
                                 source=sources.get(cam.name))
                 camera.connect()
                 self.cameras[cam.name] = camera

@@ -23,7 +23,7 @@ import numpy as np
 
 from app.config import RigConfig
 from app.datasets import lerobot_api
-from app.datasets.features import ROBOT_TYPE, build_features
+from app.datasets.features import ROBOT_TYPE, build_features, depth_key, image_key
 from app.recording.commands import SESSION_COMMANDS
 from app.recording.health import follower_faults, rig_alerts
 from app.recording.mapping import EngageRamp, SafetyFilter
@@ -106,7 +106,8 @@ class Session:
         self._realtime_offset_ns = time.time_ns() - time.monotonic_ns()
         self.features = build_features(tuple(c.name for c in config.cameras),
                                        height=config.cameras[0].height if config.cameras else 480,
-                                       width=config.cameras[0].width if config.cameras else 640)
+                                       width=config.cameras[0].width if config.cameras else 640,
+                                       depth_cameras=tuple(c.name for c in config.cameras if c.depth))
         self.recorder: RecorderThread | None = None
         self.copier: StandardizedCopyWorker | None = None
         self._standardized_copies = standardized_copies
@@ -396,7 +397,13 @@ class Session:
                 self._abort_episode(f"camera {cam.name!r} is stale (frame age {age:.2f} s); episode "
                                     "aborted — check its cable and connection")
                 return
-            frame[f"observation.images.{cam.name}"] = latest.image
+            frame[image_key(cam.name)] = latest.image
+            if cam.depth:
+                if latest.depth_mm is None:
+                    self._abort_episode(f"camera {cam.name!r} delivered a frame without its depth map; episode "
+                                        "aborted — check that its depth stream is enabled")
+                    return
+                frame[depth_key(cam.name)] = latest.depth_mm[..., None]
             times.append(self._to_realtime_ns(latest.t_monotonic))
             self._timing.add_camera(cam.name, max(age, 0.0), latest.index)
             self._last_frame_index[cam.name] = latest.index

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from app.datasets.errors import DatasetError, DatasetIntegrityError
-from app.datasets.features import SOURCE_FRAME_INDEX_KEY, isr_features, user_features
+from app.datasets.features import SOURCE_FRAME_INDEX_KEY, depth_keys, isr_features, user_features
 from app.datasets.layout import committed_episodes, read_info
 from app.datasets.reader import EpisodeData, read_episode
 from app.datasets.repair import repair_dataset
@@ -129,6 +129,13 @@ def standardize_episode(
         else:
             info["video_reason"] = "re-encoding was asked for"
         if saved is None:
+            depth = depth_keys(raw_info["features"])
+            if depth:
+                # Re-encoding would decode lerobot's quantized depth as colour: not supported.
+                raise DatasetError(
+                    f"episode {episode_index} of {raw_dir}: its depth videos ({', '.join(depth)}) can only be "
+                    f"copied packet by packet, and they are not all-intra ({info.get('video_reason')}); record "
+                    "with [dataset] gop = 1")
             _open_in_order(writer, copy_index, isr_dir, episode_index)
             saved = _copy_frames(episode, indices, writer, progress)
             info["video"] = REENCODE
