@@ -17,7 +17,7 @@ import sys
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -59,16 +59,9 @@ class EpisodeRecord:
     save_latency_s: float | None = None
     timing: dict | None = None
 
-    @property
-    def kept_ratio(self) -> float | None:
-        if self.isr_frames is None or not self.frames:
-            return None
-        return self.isr_frames / self.frames
-
     def view(self) -> EpisodeView:
-        return EpisodeView(number=self.number, state=self.state, episode_index=self.episode_index,
-                           frames=self.frames, duration_s=self.duration_s, isr_frames=self.isr_frames,
-                           message=self.message, save_latency_s=self.save_latency_s)
+        """Its frozen copy for the snapshots (every field the view has)."""
+        return EpisodeView(**{f.name: getattr(self, f.name) for f in fields(EpisodeView)})
 
 
 class Session:
