@@ -141,7 +141,8 @@ class Rig:
             if not follower_only:
                 self.leader = AliciaD(AliciaDConfig(port=leader_port, baudrate=cfg.leader.baudrate,
                                                     poll_hz=cfg.leader.poll_hz,
-                                                    protocol=cfg.leader.protocol))
+                                                    protocol=cfg.leader.protocol,
+                                                    error_code_layout=cfg.leader.error_code_layout))
                 self.leader.connect()
             self.follower = Piper(PiperConfig(
                 interface=self.follower_interface, channel=self.follower_channel,
@@ -150,13 +151,16 @@ class Rig:
                 enable_timeout_s=cfg.follower.enable_timeout_s,
                 gripper_effort_nm=cfg.follower.gripper_effort_nm,
                 gripper_max_m=cfg.gripper.stroke_max_m,
+                installation_position=cfg.follower.installation_position,
             ))
             self.follower.connect()
             self.follower.enable()
             for cam in ([] if follower_only else cfg.cameras):
                 camera = Camera(CameraConfig(name=cam.name, backend=cam.backend, width=cam.width,
                                              height=cam.height, fps=cam.fps, device=cam.device,
-                                             serial=cam.serial),
+                                             serial=cam.serial, file=None if cam.file is None else str(cam.file),
+                                             depth=cam.depth, frame_timeout_s=cam.frame_timeout_s,
+                                             pace_files=cam.pace_files),
                                 source=sources.get(cam.name))
                 camera.connect()
                 self.cameras[cam.name] = camera

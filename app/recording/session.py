@@ -17,13 +17,13 @@ import sys
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
 from app.config import RigConfig
 from app.datasets import lerobot_api
-from app.datasets.features import ROBOT_TYPE, build_features
+from app.datasets.features import ROBOT_TYPE, build_features, depth_key, image_key
 from app.recording.commands import SESSION_COMMANDS
 from app.recording.health import follower_faults, rig_alerts
 from app.recording.mapping import EngageRamp, SafetyFilter
@@ -59,16 +59,9 @@ class EpisodeRecord:
     save_latency_s: float | None = None
     timing: dict | None = None
 
-    @property
-    def kept_ratio(self) -> float | None:
-        if self.isr_frames is None or not self.frames:
-            return None
-        return self.isr_frames / self.frames
-
     def view(self) -> EpisodeView:
-        return EpisodeView(number=self.number, state=self.state, episode_index=self.episode_index,
-                           frames=self.frames, duration_s=self.duration_s, isr_frames=self.isr_frames,
-                           message=self.message, save_latency_s=self.save_latency_s)
+        """Its frozen copy for the snapshots (every field the view has)."""
+        return EpisodeView(**{f.name: getattr(self, f.name) for f in fields(EpisodeView)})
 
 
 class Session:
@@ -106,7 +99,8 @@ class Session:
         self._realtime_offset_ns = time.time_ns() - time.monotonic_ns()
         self.features = build_features(tuple(c.name for c in config.cameras),
                                        height=config.cameras[0].height if config.cameras else 480,
-                                       width=config.cameras[0].width if config.cameras else 640)
+                                       width=config.cameras[0].width if config.cameras else 640,
+                                       depth_cameras=tuple(c.name for c in config.cameras if c.depth))
         self.recorder: RecorderThread | None = None
         self.copier: StandardizedCopyWorker | None = None
         self._standardized_copies = standardized_copies
@@ -396,7 +390,13 @@ class Session:
                 self._abort_episode(f"camera {cam.name!r} is stale (frame age {age:.2f} s); episode "
                                     "aborted — check its cable and connection")
                 return
-            frame[f"observation.images.{cam.name}"] = latest.image
+            frame[image_key(cam.name)] = latest.image
+            if cam.depth:
+                if latest.depth_mm is None:
+                    self._abort_episode(f"camera {cam.name!r} delivered a frame without its depth map; episode "
+                                        "aborted — check that its depth stream is enabled")
+                    return
+                frame[depth_key(cam.name)] = latest.depth_mm[..., None]
             times.append(self._to_realtime_ns(latest.t_monotonic))
             self._timing.add_camera(cam.name, max(age, 0.0), latest.index)
             self._last_frame_index[cam.name] = latest.index
