@@ -6,7 +6,7 @@ The recording process reaches these only through the transports a real rig has: 
 a CAN bus (python-can interface ``unix_can``) and a frame source, so it carries exactly what it
 carries on the real rig. Where each device is reached is published in the runtime directory
 (`rig_publication`); faults are injected over the control socket (`rig_control`), e.g.
-``{"cmd": "inject", "device": "follower", "fault": "silence", "seconds": 1}``.
+``{"cmd": "inject", "device": "follower", "fault": "silence", "args": {"seconds": 1}}``.
 
 The operator's clock lives here: its day starts when the process starts and again on the
 ``operator restart`` command, which a recording process sends once its devices are connected.
@@ -285,7 +285,10 @@ class SimulatedRig:
     def _cmd_inject(self, request: dict) -> dict:
         device = request.get("device")
         fault = request.get("fault")
-        args = {k: v for k, v in request.items() if k not in ("cmd", "device", "fault")}
+        args = dict(request.get("args") or {})
+        stray = sorted(set(request) - {"cmd", "device", "fault", "args"})
+        if stray:
+            raise ValueError(f"unknown key(s) {', '.join(stray)}: the fault's own arguments go in \"args\"")
         if device == "follower":
             if fault not in FOLLOWER_FAULTS:
                 raise ValueError(f"unknown follower fault {fault!r}; one of {', '.join(FOLLOWER_FAULTS)}")

@@ -3,7 +3,7 @@
 Requests are ``{"cmd": NAME, ...arguments}``; every reply has ``"ok"`` and, when false, an
 ``"error"`` that names what was wrong. What the commands do is the rig's business
 (`sim_drivers.rig.SimulatedRig.execute`); this module only carries them. Tests and tools inject
-faults through it (`SimRigClient.call("inject", device="follower", fault="silence", seconds=1)`).
+faults through it (`SimRigClient.inject("follower", "silence", seconds=1)`).
 """
 
 from __future__ import annotations
@@ -134,6 +134,11 @@ class SimRigClient:
         finally:
             sock.close()
         return json.loads(reply)
+
+    def inject(self, device: str, fault: str, /, **args: object) -> dict:
+        """One of the device's faults with its arguments, e.g. ``inject("follower", "motor_fault",
+        motor=3, fault="collision protection")``."""
+        return self.call("inject", device=device, fault=fault, args=args)
 
     def call(self, cmd: str, **args: object) -> dict:
         """`request`, raising `SimRigCommandError` with the rig's reason when it refuses."""

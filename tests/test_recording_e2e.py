@@ -139,8 +139,8 @@ def test_a_follower_fault_aborts_the_episode_naming_motor_and_fault_and_holds_un
         _run(session)
         session.command("start")
         record_frames(session, 10)
-        arm = session.rig.sim.follower
-        arm.inject("motor_fault", motor=3, fault="collision protection")
+        arm = session.rig.sim_rig.client  # the simulated arm, in the sim-rig process
+        arm.inject("follower", "motor_fault", motor=3, fault="collision protection")
         wait_until(lambda: session.state == SessionState.FAULT, 10, what="the fault state")
         record = session.episodes[-1]
         assert record.state == "aborted" and "motor 3: collision protection" in record.message
@@ -157,7 +157,7 @@ def test_a_follower_fault_aborts_the_episode_naming_motor_and_fault_and_holds_un
         session.command("reset")  # the fault persists: still held
         wait_until(lambda: any("still reports a fault" in m for m in session.messages), 10, what="the persisting fault")
         assert session.state == SessionState.FAULT
-        arm.inject("clear")  # the cause is gone once the arm reports so
+        arm.inject("follower", "clear")  # the cause is gone once the arm reports so
         wait_until(lambda: not session.rig.follower.state().has_fault, 5, what="the arm's report without the fault")
         session.command("reset")
         wait_until(lambda: session.state == SessionState.IDLE, 10, what="the recovery")

@@ -122,11 +122,11 @@ def test_sim_rig_process_serves_the_real_drivers_takes_faults_and_stops_on_sigte
         client = SimRigClient(publication.control_socket)
         status = client.call("status")
         assert status["follower"]["enabled_mask"] == 0x3F and status["cameras"]["wrist"]["frames_published"] > 0
-        client.call("inject", device="follower", fault="silence", seconds=30)
+        client.inject("follower", "silence", seconds=30)
         wait_until(lambda: follower.state().stale, 10, what="the follower to fall silent")
-        client.call("inject", device="follower", fault="clear")
+        client.inject("follower", "clear")
         wait_until(lambda: not follower.state().stale, 10, what="the follower back")
-        client.call("inject", device="leader", fault="garbage", n=40)
+        client.inject("leader", "garbage", n=40)
         wait_until(lambda: client.call("status")["leader"]["pending_faults"] == 0, 10, what="the garbage sent")
         client.call("camera", name="wrist", action="unplug")
         wait_until(lambda: camera.stats().status == "unplugged", 10, what="the unplug")
@@ -139,6 +139,9 @@ def test_sim_rig_process_serves_the_real_drivers_takes_faults_and_stops_on_sigte
         for bad, reason in ((dict(cmd="dance"), "unknown command 'dance'"),
                             (dict(cmd="inject", device="follower", fault="fire"), "unknown follower fault 'fire'"),
                             (dict(cmd="inject", device="cameras", fault="x"), "device must be 'leader' or 'follower'"),
+                            (dict(cmd="inject", device="follower", fault="silence", seconds=1), "go in \"args\""),
+                            (dict(cmd="inject", device="follower", fault="motor_fault", args={"motor": 9}),
+                             "motor 9 is not 1..6"),
                             (dict(cmd="camera", name="top", action="unplug"), "no camera 'top'"),
                             (dict(cmd="camera", name="wrist", action="shake"), "action must be one of")):
             with pytest.raises(SimRigCommandError, match=reason):
