@@ -20,15 +20,18 @@ ENVIRONMENT = {
 }
 
 
-def configure_process(log_level: int | None = logging.INFO) -> None:
+def configure_process(log_level: int | None = logging.INFO, *, media: bool = True) -> None:
     """Environment and quiet libraries; with ``log_level``, the root logger at that level (None
-    leaves logging to the caller, e.g. a test runner)."""
+    leaves logging to the caller, e.g. a test runner). ``media=False``: the process encodes and
+    reads no video (the simulated rig), so FFmpeg and torchcodec are not loaded only to quiet them."""
     for key, value in ENVIRONMENT.items():
         os.environ.setdefault(key, value)
     if log_level is not None:
         logging.basicConfig(level=log_level, format=LOG_FORMAT)
     for name in NOISY_LOGGERS:
         logging.getLogger(name).setLevel(logging.WARNING)
+    if not media:
+        return
     quiet_ffmpeg()
     from app.datasets.lerobot_api import quiet_torchcodec_warning
 

@@ -409,7 +409,8 @@ def _add_ctl(sub) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    configure_process(logging.DEBUG if args.verbose else logging.INFO)
+    # The sim-rig process starts with every recording on the simulated rig: it loads no media stack.
+    configure_process(logging.DEBUG if args.verbose else logging.INFO, media=args.func is not _cmd_sim_rig)
     try:
         return args.func(args)
     except ConfigError as exc:
