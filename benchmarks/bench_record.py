@@ -956,6 +956,9 @@ def run_lerobot(args, workdir: Path, results: list[dict]) -> None:
         if session is not None:
             session.close(save_in_progress=False, wait_for_copies=False)
         sampler.stop()
+        import shutil
+
+        shutil.rmtree(config.sim_rig.runtime_dir, ignore_errors=True)
 
 
 def worker_main(args) -> int:
