@@ -81,7 +81,8 @@ def test_errors_are_clear(recorded, tmp_path, capsys):
 @pytest.mark.parametrize("copy", ["raw", "isr"])
 def test_replay_follows_the_recorded_motion_within_limits(recorded, copy):
     config = recorded
-    plan = load_plan(config, config.raw_dir if copy == "raw" else config.isr_dir, 0)
+    # The hurried operator's episode (index 2): the shortest, as the replay runs in real time.
+    plan = load_plan(config, config.raw_dir if copy == "raw" else config.isr_dir, 2)
     assert plan.actions.shape[1] == 7
     rig = Rig(config)
     sent = []
