@@ -2,14 +2,23 @@
 
 Prints a Markdown report (command line, machine, one column per run and episode length).
 Usage:  .venv/bin/python benchmarks/bench_record.py [--durations 30,120,300 | --quick] [--frontends headless,tui]
-            [--gops 1,2] [--estop-trials 20] [--session-s 600] [--json out.json]
+            [--sim-rig own,in-process] [--gops 1,2] [--runs RUN,...] [--estop-trials 20] [--session-s 600]
+            [--json out.json]
 
 Setup: the simulated rig of `config/sim.toml` (two 640x480 cameras at 30 Hz, the Alicia-D leader on a
-pty, the Piper on a python-can virtual bus). The synthetic operator keeps moving the arm (so the
-cameras see motion, as in a demonstration), but its button presses are ignored: the benchmark starts
-and saves every episode itself, at exactly the requested length. Each write path runs in its own
-worker process, so memory and CPU figures are not mixed, and records one unreported warm-up episode
-first (first-use costs such as creating the dataset are not what a long session pays per episode).
+pty, the Piper on a CAN bus). The synthetic operator keeps moving the arm (so the cameras see motion,
+as in a demonstration), but its button presses are ignored (`[operator] press_buttons = false`): the
+benchmark starts and saves every episode itself, at exactly the requested length. Each write path runs
+in its own worker process, so memory and CPU figures are not mixed, and records one unreported warm-up
+episode first (first-use costs such as creating the dataset are not what a long session pays per
+episode).
+
+Where the simulated devices run (`--sim-rig`, each its own run, side by side): **own** — in the
+sim-rig process (`isr-teleop sim-rig`, as the product runs them), so the recording process carries
+the drivers alone, as on the real rig: the leader on a pty, the follower on a unix_can bus, the
+cameras read from shared memory; **in-process** — inside the recording process (`[sim_rig]
+in_recording_process = true`: renderers in the camera threads, a python-can virtual bus), as before
+the sim-rig process existed.
 
 Write paths:
 - **isr-teleop**, as labs run it: the recording daemon (`isr-teleop record --headless`) in its own
@@ -88,23 +97,43 @@ PAGE_KB = os.sysconf("SC_PAGE_SIZE") // 1024
 MODES = ("isr-teleop", "lerobot")
 FRONTENDS = ("headless", "tui")
 # One run per write path and front end, each in its own worker process (and its own daemon).
-RUNS = ("isr-teleop:headless", "isr-teleop:tui", "lerobot")
+BASE_RUNS = ("isr-teleop:headless", "isr-teleop:tui", "lerobot")
 RUN_TITLES = {"isr-teleop:headless": "isr-teleop headless", "isr-teleop:tui": "isr-teleop + TUI",
               "lerobot": "LeRobot default", "session": "operator session + TUI"}
-# A run of the headless daemon with another raw keyframe interval: "isr-teleop:headless@gop2".
+# Where the simulated devices run: the sim-rig process, or inside the recording process.
+PLACEMENTS = ("own", "in-process")
+PLACEMENT_TITLES = {"own": "sim-rig process", "in-process": "sims in-process"}
+# A run is its base and tags: "isr-teleop:headless@gop2@own" is the headless daemon with raw keyframe
+# interval 2, the simulators in the sim-rig process. The runs of a default invocation:
+RUNS = tuple(f"{base}@{placement}" for placement in PLACEMENTS for base in BASE_RUNS)
 GOP_SUFFIX = "@gop"
 ENCODER_THREAD = "video encoder "  # app.datasets.lerobot_api.ENCODER_THREAD_PREFIX, without importing the app here
 TARGET_REMUX_COPY_S = 1.0  # save pressed -> standardized copy done, by remux, for any episode length
 
 
+def run_parts(run: str) -> tuple[str, int | None, str]:
+    """(base, gop or None, placement) of a run name; placement "own" when it names none."""
+    base, *tags = run.split("@")
+    gop = next((int(t[3:]) for t in tags if t.startswith("gop")), None)
+    placement = next((t for t in tags if t in PLACEMENTS), "own")
+    return base, gop, placement
+
+
 def run_title(run: str) -> str:
-    base, _, gop = run.partition(GOP_SUFFIX)
-    return RUN_TITLES.get(base, base) + (f" gop {gop}" if gop else "")
+    base, gop, placement = run_parts(run)
+    named = any(t in PLACEMENTS for t in run.split("@")[1:])
+    return (RUN_TITLES.get(base, base) + (f" gop {gop}" if gop is not None else "")
+            + (f" · {PLACEMENT_TITLES[placement]}" if named else ""))
 
 
 def run_gop(run: str, default: int) -> int:
-    _, _, gop = run.partition(GOP_SUFFIX)
-    return int(gop) if gop else default
+    gop = run_parts(run)[1]
+    return default if gop is None else gop
+
+
+def short_runtime_dir() -> Path:
+    """A sim-rig runtime directory short enough for its Unix sockets (the work directory may be deep)."""
+    return Path(tempfile.mkdtemp(prefix="isr-bench-sim-"))
 TARGET_MAX_MS = 25.0
 TARGET_ESTOP_P99_MS = 20.0
 RSS_SAMPLE_S = 0.5
@@ -179,6 +208,28 @@ def descendants(pid: int | None = None) -> list[int]:
                     out.append(kid)
                     stack.append(kid)
     return out
+
+
+def direct_children(pid: int) -> list[int]:
+    """Live child processes of ``pid`` (not their children)."""
+    out: list[int] = []
+    try:
+        tasks = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for tid in tasks:
+        try:
+            out += [int(kid) for kid in Path(f"/proc/{pid}/task/{tid}/children").read_text().split()]
+        except OSError:
+            continue
+    return out
+
+
+def _cmdline(pid: int) -> bytes:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return b""
 
 
 def host_busy_s() -> float | None:
@@ -480,9 +531,9 @@ class ProcessCpu:
 
 
 def _sim_config_text(workdir: Path, *, name: str, socket_path: Path, channel: str, idle_s: float,
-                     press_buttons: bool, gop: int = 1) -> str:
-    """config/sim.toml for one benchmark daemon: its own CAN channel, socket and dataset root, and the
-    raw videos' keyframe interval."""
+                     press_buttons: bool, gop: int = 1, placement: str = "own", runtime_dir: Path | None = None) -> str:
+    """config/sim.toml for one benchmark daemon: its own CAN channel, socket, sim-rig directory and
+    dataset root, the raw videos' keyframe interval and the simulators where ``placement`` says."""
     import re
 
     text = (REPO / "config" / "sim.toml").read_text()
@@ -490,7 +541,9 @@ def _sim_config_text(workdir: Path, *, name: str, socket_path: Path, channel: st
               ("dataset", "name"): f'"{name}"', ("daemon", "socket_path"): f'"{socket_path}"',
               ("dataset", "gop"): str(int(gop)),
               ("operator", "idle_s"): repr(float(idle_s)),
-              ("operator", "press_buttons"): "true" if press_buttons else "false"}
+              ("operator", "press_buttons"): "true" if press_buttons else "false",
+              ("sim_rig", "in_recording_process"): "true" if placement == "in-process" else "false",
+              ("sim_rig", "runtime_dir"): f'"{runtime_dir or short_runtime_dir()}"'}
     lines = text.splitlines()
     section = ""
     for i, line in enumerate(lines):
@@ -510,17 +563,22 @@ class DaemonUnderTest:
     """`isr-teleop record --headless` as a lab runs it, optionally with the TUI attached in a terminal,
     and the benchmark's own client on the same socket (polling at 2 Hz, as a light ctl would)."""
 
-    def __init__(self, workdir: Path, *, frontend: str, idle_s: float, press_buttons: bool, gop: int = 1):
+    def __init__(self, workdir: Path, *, frontend: str, idle_s: float, press_buttons: bool, gop: int = 1,
+                 placement: str = "own"):
         from app.frontends.client import DaemonClient
         from app.frontends.daemon_process import DaemonProcess, daemon_command
 
         workdir.mkdir(parents=True, exist_ok=True)
         # Unix socket paths are limited to 107 bytes; the work directory may be deep.
         self.socket_path = Path(tempfile.mkdtemp(prefix="isr-bench-")) / "daemon.sock"
+        self.placement = placement
+        self.workdir = workdir
+        self.runtime_dir = short_runtime_dir()
         config_path = workdir / "rig.toml"
         config_path.write_text(_sim_config_text(workdir / "data", name="bench", socket_path=self.socket_path,
                                                 channel=f"bench-can-{os.getpid()}", idle_s=idle_s,
-                                                press_buttons=press_buttons, gop=gop))
+                                                press_buttons=press_buttons, gop=gop, placement=placement,
+                                                runtime_dir=self.runtime_dir))
         self.gop = gop
         self.raw_dir = workdir / "data" / "bench" / "raw"
         self.isr_dir = workdir / "data" / "bench" / "isr"
@@ -540,8 +598,8 @@ class DaemonUnderTest:
                                         str(self.socket_path)], cwd=REPO)
             _wait(lambda: self.client.request("hello")["clients"] >= 2, 60, "the TUI to attach")
             time.sleep(2.0)  # its first full draw
-        _log(f"daemon pid {self.daemon.pid} engaged; front end: {frontend}; scheduling: "
-             f"{self.client.request('hello')['scheduling']['summary']}")
+        _log(f"daemon pid {self.daemon.pid} engaged; front end: {frontend}; simulators: "
+             f"{PLACEMENT_TITLES[placement]}; scheduling: {self.client.request('hello')['scheduling']['summary']}")
 
     def cpu_meter(self) -> "ProcessCpu":
         return ProcessCpu(self.pids(), self.thread_names())
@@ -566,8 +624,10 @@ class DaemonUnderTest:
 
     def pids(self) -> dict[str, int | None]:
         daemon_pid = self.daemon.pid
-        workers = [pid for pid in descendants(daemon_pid)]
-        return {"daemon": daemon_pid, "copy worker": workers[0] if workers else None,
+        children = direct_children(daemon_pid)
+        sim_rig = next((pid for pid in children if b"sim-rig" in _cmdline(pid)), None)
+        workers = [pid for pid in children if pid != sim_rig]
+        return {"daemon": daemon_pid, "copy worker": workers[0] if workers else None, "sim-rig": sim_rig,
                 "tui": self.tui.proc.pid if self.tui is not None else None}
 
     def status(self) -> dict:
@@ -619,13 +679,18 @@ class DaemonUnderTest:
             self.client.close()
             if self.tui is not None:
                 self.tui.kill_with_its_terminal()
+            import shutil
+
+            with contextlib.suppress(OSError):  # the sim-rig's log beside the daemon's
+                shutil.copy(self.runtime_dir / "sim-rig.log", self.workdir / "sim-rig.log")
+            shutil.rmtree(self.runtime_dir, ignore_errors=True)
 
 
 def run_isr_teleop(args, workdir: Path, results: list[dict]) -> None:
     """The product's write path as labs run it: the daemon process, headless or with the TUI."""
     frontend = args.frontend
     rig = DaemonUnderTest(workdir / f"isr-teleop-{frontend}", frontend=frontend, idle_s=args.operator_idle_s,
-                          press_buttons=False, gop=args.gop)
+                          press_buttons=False, gop=args.gop, placement=args.placement)
     sampler = RssSampler(pid=rig.daemon.pid)
     sampler.start()
     try:
@@ -721,7 +786,8 @@ def _cores(cpu: dict) -> dict:
 def run_operator_session(args, workdir: Path, results: list[dict]) -> None:
     """The synthetic operator records on its own for --session-s with the TUI attached, as an
     operator's session would go: every episode it saves or that is aborted is reported."""
-    rig = DaemonUnderTest(workdir / "session", frontend="tui", idle_s=4.0, press_buttons=True)
+    rig = DaemonUnderTest(workdir / "session", frontend="tui", idle_s=4.0, press_buttons=True,
+                          placement=args.placement)
     try:
         cpu = rig.cpu_meter()
         deadline = time.monotonic() + args.session_s
@@ -814,7 +880,12 @@ def run_lerobot(args, workdir: Path, results: list[dict]) -> None:
 
     from app.datasets.features import ROBOT_TYPE
 
+    from dataclasses import replace
+
     config = sim_config(workdir / "lerobot-rig", operator_idle_s=args.operator_idle_s, camera_size=(640, 480))
+    config = replace(config, operator=replace(config.operator, press_buttons=False),
+                     sim_rig=replace(config.sim_rig, in_recording_process=args.placement == "in-process",
+                                     runtime_dir=short_runtime_dir()))
     sampler = RssSampler()
     sampler.start()
     session = None
@@ -885,6 +956,9 @@ def run_lerobot(args, workdir: Path, results: list[dict]) -> None:
         if session is not None:
             session.close(save_in_progress=False, wait_for_copies=False)
         sampler.stop()
+        import shutil
+
+        shutil.rmtree(config.sim_rig.runtime_dir, ignore_errors=True)
 
 
 def worker_main(args) -> int:
@@ -897,12 +971,13 @@ def worker_main(args) -> int:
     workdir = Path(args.workdir)
     out = {"mode": args.worker, "episodes": [], "error": None}
     try:
-        if args.worker.startswith("isr-teleop:"):
-            args.frontend = args.worker.split(":", 1)[1].partition(GOP_SUFFIX)[0]
+        base, _gop, args.placement = run_parts(args.worker)
+        if base.startswith("isr-teleop:"):
+            args.frontend = base.split(":", 1)[1]
             args.gop = run_gop(args.worker, args.gops[0])
             runner = run_isr_teleop
         else:
-            runner = {"lerobot": run_lerobot, "session": run_operator_session}[args.worker]
+            runner = {"lerobot": run_lerobot, "session": run_operator_session}[base]
         runner(args, workdir, out["episodes"])  # episodes done so far are reported even after a failure
     except KeyboardInterrupt:
         out["error"] = "interrupted"
@@ -959,7 +1034,7 @@ def table(durations: list[float], runs: dict[str, dict]) -> str:
     columns = []  # (run, episode dict or None)
     for d in durations:
         for mode, run in runs.items():
-            if mode == "session":
+            if run_parts(mode)[0] == "session":
                 continue
             episode = next((e for e in run["episodes"] if e["duration_s"] == d), None)
             columns.append((mode, d, episode))
@@ -1006,6 +1081,12 @@ def table(durations: list[float], runs: dict[str, dict]) -> str:
     # The session aborts an episode when the follower's feedback is older than its timeout; the
     # LeRobot loop records on, so this row shows what the same starvation did there.
     row("follower feedback age at the tick p99 / max (ms)", "< 100 (session aborts beyond)", follower_age)
+
+    def leader_age(m, e):
+        age = (e.get("timing") or {}).get("leader_age") or {}
+        return f"{_fmt(age.get('p99_ms'), 1)} / {_fmt(age.get('max_ms'), 1)}"
+
+    row("leader sample age at the tick p99 / max (ms)", "< 100 (the follower holds beyond)", leader_age)
     row("overruns per minute", "", lambda m, e: f"{_fmt(e['overruns_per_min'], 1)} ({_fmt(e['overruns'])})")
 
     row("camera frames skipped (timing)", "0", lambda m, e: _per_camera(e["camera_skipped_frames"])
@@ -1060,7 +1141,7 @@ def table(durations: list[float], runs: dict[str, dict]) -> str:
         cpu = e.get("process_cpu")
         if not cpu:
             return "—"
-        top = sorted(cpu["threads"].items(), key=lambda kv: -kv[1])[:6]
+        top = sorted(cpu["threads"].items(), key=lambda kv: -kv[1])[:8]
         return ", ".join(f"{k} {v:.2f}" for k, v in top)
 
     row("CPU per process while recording (cores)", "", per_process)
@@ -1077,7 +1158,7 @@ def table(durations: list[float], runs: dict[str, dict]) -> str:
     flat_cells = []
     for mode, run in runs.items():
         episodes = [e for e in run.get("episodes", []) if "rss" in e or e.get("failed")]
-        if episodes:
+        if episodes and run_parts(mode)[0] != "session":
             ok, why = rss_flat(episodes)
             verdict = "unknown" if ok is None else ("flat" if ok else "NOT flat")
             flat_cells.append(f"{run_title(mode)}: {verdict}{_mark(ok)} ({why})")
@@ -1106,7 +1187,10 @@ def report(args, machine: dict, load_start, load_end, runs: dict, command: str) 
     out.append("")
     out.append(f"Rig: simulated (config/sim.toml), 2 cameras 640×480 at 30 Hz, "
                f"operator moving (idle {args.operator_idle_s:g} s between its demonstrations, its button presses "
-               f"ignored); {args.warmup_s:g} s warm-up episode per run not reported. isr-teleop: the daemon "
+               f"ignored); {args.warmup_s:g} s warm-up episode per run not reported. Simulated devices: "
+               "'sim-rig process' = in `isr-teleop sim-rig` (the recording process holds the drivers alone: pty, "
+               "unix_can bus, shared-memory cameras), 'sims in-process' = inside the recording process (renderers "
+               "in its camera threads, a python-can virtual bus). isr-teleop: the daemon "
                "process (headless, or with the TUI attached in a terminal), h264 streaming encode in its writer "
                f"thread (raw keyframe interval: gop {', '.join(map(str, args.gops))}; 1 = every frame a keyframe, "
                "copied by packet into the standardized copy), ISR copy in a nice-10 child process; LeRobot "
@@ -1122,8 +1206,9 @@ def report(args, machine: dict, load_start, load_end, runs: dict, command: str) 
         out += ["", "E-stop latency: key press in the TUI (or `ctl estop` headless) → the stop frame on the bus, "
                     "from the daemon's own timestamp (CLOCK_MONOTONIC is shared across processes); the arm is "
                     "reset and engaged again between trials.", "", estops]
-    if "session" in runs:
-        out += ["", session_table(runs["session"], args)]
+    for mode, run in runs.items():
+        if run_parts(mode)[0] == "session":
+            out += ["", session_table(run, args)]
     for mode, run in runs.items():
         if run.get("error"):
             out.append("")
@@ -1207,6 +1292,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--frontends", default=",".join(FRONTENDS),
                    help="isr-teleop's front ends, each its own daemon run: headless (ctl only) and/or tui "
                         "(the TUI attached in a terminal); default both")
+    p.add_argument("--sim-rig", default=",".join(PLACEMENTS),
+                   help="where the simulated devices run, each its own run: own (the sim-rig process, as the "
+                        "product runs them) and/or in-process (inside the recording process); default both")
+    p.add_argument("--runs", default=None,
+                   help="exactly these runs, comma-separated, instead of --modes x --frontends x --sim-rig x --gops, "
+                        "e.g. isr-teleop:headless@own,isr-teleop:tui@in-process,lerobot@own")
     p.add_argument("--gops", default="1",
                    help="raw keyframe intervals ([dataset] gop), comma-separated: one headless daemon run per "
                         "value when more than one is given, e.g. 1,2 for remux against re-encode (default 1)")
@@ -1251,16 +1342,28 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error(f"--gops: expected comma-separated integers, got {args.gops!r}")
     if not args.gops or any(g < 1 for g in args.gops):
         p.error("--gops: keyframe intervals must be >= 1")
-    args.runs = []
-    for run in RUNS:
-        if run.split(":")[0] not in args.modes or (":" in run and run.split(":")[1] not in args.frontends):
-            continue
-        if run == "isr-teleop:headless" and len(args.gops) > 1:
-            args.runs += [f"{run}{GOP_SUFFIX}{g}" for g in args.gops]
-        else:
-            args.runs.append(run)
+    args.sim_rig = [v.strip() for v in args.sim_rig.split(",") if v.strip()]
+    bad = [v for v in args.sim_rig if v not in PLACEMENTS]
+    if bad or not args.sim_rig:
+        p.error(f"unknown --sim-rig placement(s) {bad}; choose from {PLACEMENTS}")
+    if args.runs is not None:
+        args.runs = [r.strip() for r in args.runs.split(",") if r.strip()]
+        bad = [r for r in args.runs if run_parts(r)[0] not in BASE_RUNS]
+        if bad:
+            p.error(f"unknown run(s) {bad}; a run is one of {', '.join(BASE_RUNS)} with tags @own or @in-process "
+                    "and, for isr-teleop:headless, @gopN")
+    else:
+        args.runs = []
+        for placement in args.sim_rig:
+            for run in BASE_RUNS:
+                if run.split(":")[0] not in args.modes or (":" in run and run.split(":")[1] not in args.frontends):
+                    continue
+                if run == "isr-teleop:headless" and len(args.gops) > 1:
+                    args.runs += [f"{run}{GOP_SUFFIX}{g}@{placement}" for g in args.gops]
+                else:
+                    args.runs.append(f"{run}@{placement}")
     if args.session_s > 0:
-        args.runs.append("session")
+        args.runs.append(f"session@{args.sim_rig[0]}")
     return args
 
 
@@ -1280,7 +1383,7 @@ def run_workers(args, workdir: Path) -> tuple[dict[str, dict], bool]:
     interrupted = False
     try:
         for mode in args.runs:
-            directory = workdir / mode.replace(":", "-")
+            directory = workdir / mode.replace(":", "-").replace("@", "-")
             directory.mkdir(parents=True, exist_ok=True)
             _log(f"{mode}: starting worker (episodes {', '.join(f'{d:g}' for d in args.durations)} s)")
             procs[mode] = subprocess.Popen(
@@ -1306,7 +1409,7 @@ def run_workers(args, workdir: Path) -> tuple[dict[str, dict], bool]:
     runs = {}
     for mode, proc in procs.items():
         try:
-            runs[mode] = json.loads((workdir / mode.replace(":", "-") / "result.json").read_text())
+            runs[mode] = json.loads((workdir / mode.replace(":", "-").replace("@", "-") / "result.json").read_text())
         except (OSError, ValueError):
             runs[mode] = {"mode": mode, "episodes": [],
                           "error": f"worker exited with code {proc.returncode} and no results"}

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.config import CONFIG_DIR, load_config, with_overrides
+from app.config import load_config, with_overrides
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -25,17 +25,20 @@ _channels = itertools.count()
 
 def sim_config(root: Path, *, name: str = "ds", operator_idle_s: float = 1000.0, time_scale: float = 1.0,
                camera_size: tuple[int, int] = (320, 240), **dataset_overrides):
-    """The simulated rig on its own CAN channel and socket. A large ``operator_idle_s`` keeps
-    the synthetic operator at rest, so only the test's commands start and stop episodes. Cameras
-    are ``camera_size`` (width, height): smaller than the rig's, so rendering and encoding cost a
-    quarter as much (the frame stamps need at least 256 pixels of width)."""
+    """The simulated rig on its own CAN channel, socket and sim-rig runtime directory. A large
+    ``operator_idle_s`` keeps the synthetic operator at rest, so only the test's commands start
+    and stop episodes. Cameras are ``camera_size`` (width, height): smaller than the rig's, so
+    rendering and encoding cost a quarter as much (the frame stamps need at least 256 pixels of
+    width)."""
     config = with_overrides(load_config(), root=root, name=name)
-    channel = f"test-can-{os.getpid()}-{next(_channels)}"
+    number = next(_channels)
+    channel = f"test-can-{os.getpid()}-{number}"
     width, height = camera_size
     return replace(
         config,
         cameras=tuple(replace(c, width=width, height=height) for c in config.cameras),
         follower=replace(config.follower, channel=channel),
+        sim_rig=replace(config.sim_rig, runtime_dir=root / f"sim-{number}"),
         operator=replace(config.operator, idle_s=operator_idle_s, time_scale=time_scale),
         daemon=replace(config.daemon, socket_path=root / f"ctl-{channel}.sock"),
         dataset=replace(config.dataset, **dataset_overrides),
@@ -88,9 +91,9 @@ def video_stamps(dataset_dir: Path, episode_index: int, key: str) -> list[int]:
 
 
 def write_sim_config(path: Path, root: Path, channel: str) -> Path:
-    """config/sim.toml on its own CAN channel and socket, datasets under ``root``/crash, the
-    synthetic operator recording short episodes on its own (idle 1 s, 3x speed)."""
-    text = (CONFIG_DIR / "sim.toml").read_text()
+    """config/sim.toml on its own CAN channel, socket and sim-rig directory, datasets under
+    ``root``/crash, the synthetic operator recording short episodes on its own (idle 1 s, 3x speed)."""
+    text = (REPO / "config" / "sim.toml").read_text()  # this tree's, which its daemon (cwd REPO) runs with
     replacements = {
         r'^channel = .*$': f'channel = "{channel}"',
         r'^idle_s = .*$': "idle_s = 1.0",
@@ -99,6 +102,7 @@ def write_sim_config(path: Path, root: Path, channel: str) -> Path:
         r'^root = .*$': f'root = "{root}"',
         r'^name = "sim_demo".*$': 'name = "crash"',
         r'^socket_path = .*$': f'socket_path = "{path.parent / (channel + ".sock")}"',
+        r'^runtime_dir = .*$': f'runtime_dir = "{path.parent / "sim"}"',
     }
     for pattern, value in replacements.items():
         text, n = re.subn(pattern, value, text, count=1, flags=re.M)
