@@ -6,7 +6,9 @@ a TUI started again attaches and shows them."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
+import signal
 import sys
 
 from recording_helpers import REPO, TerminalProcess, load_lerobot, wait_until, write_sim_config
@@ -17,6 +19,18 @@ from app.frontends.tui.app import QuitDialog, TeleopApp
 
 
 def test_killing_the_tui_leaves_the_recording_running_and_a_new_tui_attaches(tmp_path):
+    daemons: list[int] = []
+    try:
+        _check_killing_the_tui(tmp_path, daemons)
+    finally:
+        # Whatever failed, no daemon (nor its copy worker and sim-rig: its process group) outlives the test.
+        for pid in daemons:
+            if _alive(pid):
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(pid, signal.SIGKILL)
+
+
+def _check_killing_the_tui(tmp_path, daemons: list[int]) -> None:
     root = tmp_path / "data"
     config_path = write_sim_config(tmp_path / "rig.toml", root, f"tui-kill-{os.getpid()}")
     socket_path = tmp_path / f"tui-kill-{os.getpid()}.sock"
@@ -25,6 +39,7 @@ def test_killing_the_tui_leaves_the_recording_running_and_a_new_tui_attaches(tmp
     try:
         wait_until(lambda: socket_path.exists() and socket_is_live(socket_path), 90, what="the daemon's socket")
         daemon_pid = send_command(socket_path, "hello")["pid"]
+        daemons.append(daemon_pid)
         assert daemon_pid != tui.proc.pid
         # The synthetic operator presses the leader's button: wait for an episode in progress.
         wait_until(lambda: send_command(socket_path, "status")["state"] == "recording", 60, what="recording")
