@@ -4,8 +4,9 @@ same read-only probes as on a real rig; the report says what is wrong with what 
 from __future__ import annotations
 
 import json
+import os
 
-from recording_helpers import sim_config
+from recording_helpers import write_sim_config
 
 from app.config import CONFIG_DIR, load_config
 from app.frontends.cli import main
@@ -14,16 +15,14 @@ from drivers import discovery
 
 
 def test_the_simulated_rig_is_found_and_its_config_lines_printed(tmp_path, capsys):
-    config = sim_config(tmp_path)
-    path = tmp_path / "rig.toml"
-    path.write_text((CONFIG_DIR / "sim.toml").read_text().replace('channel = "isr-sim-can"',
-                                                                  f'channel = "{config.follower.channel}"'))
+    path = write_sim_config(tmp_path / "rig.toml", tmp_path / "data", f"devices-{os.getpid()}")
     assert main(["devices", "--config", str(path), "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["simulated"] is True
     leaders = [p["alicia_d"] for p in report["serial_ports"] if p["alicia_d"]]
     assert leaders and leaders[0]["serial"] == "ADLS2026SIM00001" and leaders[0]["protocol"] == "g3"
-    (can,) = [c for c in report["can_interfaces"] if c["name"] == config.follower.channel]
+    (can,) = [c for c in report["can_interfaces"] if c["operstate"] == "simulated"]
+    assert can["kind"] == "unix_can" and can["bitrate"] == 1_000_000  # the sim-rig process's bus
     assert can["piper"]["firmware"] == "S-V1.8-8" and can["piper"]["feedback_seen"]
     assert f'port = "{leaders[0]["port"]}"' in "\n".join(report["config_lines"])
 

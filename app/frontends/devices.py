@@ -2,9 +2,9 @@
 has the follower, which camera serial is which — and the config lines that select them.
 
 Everything is probed read-only (`drivers.discovery`): the Alicia-D answers its version query, the
-Piper its firmware query; nothing is enabled, moved, torqued or re-zeroed. On the simulated rig
-the simulated devices are started and probed the same way, so the command shows what a real rig
-would show.
+Piper its firmware query; nothing is enabled, moved, torqued or re-zeroed. On the simulated rig the
+sim-rig process (the one running, or one started for the probe) is probed the same way, through its
+pty and its CAN bus, so the command shows what a real rig would show.
 """
 
 from __future__ import annotations
@@ -20,39 +20,27 @@ from drivers import discovery
 
 @contextlib.contextmanager
 def simulated_devices(config: RigConfig):
-    """The simulated leader (on its pseudo-terminal) and follower (on its CAN bus), standing still."""
-    import numpy as np
+    """The sim-rig's publication (where its leader, bus and cameras are), from the one running or from
+    one started for as long as the probe takes."""
+    from app.recording.sim_rig import connect_sim_rig
 
-    from sim_drivers.alicia_d import LeaderPose, SimAliciaD
-    from sim_drivers.piper import SimPiper
-
-    follower = SimPiper(channel=config.follower.channel, interface=config.follower.interface)
-    leader = SimAliciaD(lambda: LeaderPose(joints_rad=np.zeros(6), gripper=1.0, left_button=False,
-                                           right_button=False))
-    follower.start()
-    leader.start()
+    connection = connect_sim_rig(config)
     try:
-        yield leader, follower
+        yield connection.publication
     finally:
-        leader.stop()
-        follower.stop()
+        connection.close()
 
 
 def probe(config: RigConfig, *, do_probe: bool = True, timeout_s: float = 0.5) -> discovery.DeviceReport:
-    """This machine's devices; on the simulated rig, its simulated leader and follower as well."""
+    """This machine's devices; on the simulated rig, the sim-rig's leader and follower as well."""
     if not config.simulated:
         return discovery.discover(probe=do_probe, timeout_s=timeout_s)
-    with simulated_devices(config) as (leader, _follower):
-        report = discovery.discover(probe=do_probe, timeout_s=timeout_s, extra_serial_ports=[leader.port])
-        channel = config.follower.channel
-        if do_probe:
-            piper = discovery.probe_piper(config.follower.interface, channel)
-            simulated = discovery.CanInterface(name=channel, operstate="simulated", is_up=True,
-                                               kind=config.follower.interface, piper=piper,
-                                               probe_note=None if piper else "no Piper answered")
-        else:
-            simulated = discovery.CanInterface(name=channel, operstate="simulated", is_up=True,
-                                               kind=config.follower.interface, probe_note="not probed")
+    with simulated_devices(config) as rig:
+        report = discovery.discover(probe=do_probe, timeout_s=timeout_s, extra_serial_ports=[rig.leader_port])
+        piper = discovery.probe_piper(rig.can_interface, rig.can_channel) if do_probe else None
+        simulated = discovery.CanInterface(
+            name=rig.can_channel, operstate="simulated", is_up=True, kind=rig.can_interface, bitrate=rig.can_bitrate,
+            piper=piper, probe_note=None if piper else ("no Piper answered" if do_probe else "not probed"))
     return replace(report, can_interfaces=report.can_interfaces + (simulated,))
 
 
