@@ -29,7 +29,8 @@ def _leader(stale=False):
 
 def _follower(estopped=False, faults=()):
     state = SimpleNamespace(stale=False, stale_reason=None, estopped=estopped, rates_hz={0x2A5: 200.0},
-                            feedback_age_s=0.003, has_fault=bool(faults), active_faults=tuple(faults))
+                            feedback_age_s=0.003, has_fault=bool(faults), active_faults=tuple(faults),
+                            all_enabled=True)
     stats = SimpleNamespace(malformed_frames=0, error_frames=0, send_errors=0, bus_receive_errors=0,
                             clamped_commands=0, refused_commands=0, last_send_error=None)
     return SimpleNamespace(state=lambda: state, stats=lambda: stats, firmware="S-V1.8-8", is_connected=True)

@@ -52,8 +52,14 @@ def test_killing_the_sim_rig_mid_episode_aborts_it_keeps_the_saved_ones_and_reco
         restarted = subprocess.Popen([sys.executable, "-m", "app", "sim-rig", "--spec",
                                       str(config.sim_rig.runtime_dir / pub.SPEC_FILE)],
                                      cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+        # The follower comes back as a power-cycled Piper does, its motors disabled: the session stops
+        # following and says so; a reset enables them.
         wait_until(lambda: _health(session, config)["leader"] == "connected"
-                   and _health(session, config)["follower"] == "connected", 60, what="leader and follower back")
+                   and _health(session, config)["follower"] == "motors disabled", 60, what="leader and follower back")
+        wait_until(lambda: session.state == State.IDLE, 10, what="the session to stop following")
+        assert any("motors are disabled" in m for m in session.messages)
+        session.command("reset")
+        wait_until(lambda: _health(session, config)["follower"] == "connected", 30, what="the motors enabled")
         for camera in session.rig.cameras.values():  # what `c` / `ctl reconnect_cameras` does
             camera.connect()
         wait_until(lambda: all(_health(session, config)[f"camera {c}"] == "streaming" for c in ("front", "wrist")),

@@ -71,6 +71,8 @@ def follower_row(follower, channel: str) -> DeviceRow:
         health, status = Health.FAULT, "fault"
     elif state.estopped:
         health, status = Health.WARN, "e-stopped"
+    elif not state.all_enabled:
+        health, status = Health.WARN, "motors disabled"
     else:
         health, status = Health.OK, "connected"
     errors = _nonzero({"malformed": stats.malformed_frames, "error frames": stats.error_frames,
@@ -109,6 +111,10 @@ def rig_alerts(rows: tuple[DeviceRow, ...], state: str) -> tuple[str, ...]:
     out = []
     if state == "estop":
         out.append("EMERGENCY STOP: the follower is stopped. Press r to reset, then e to engage.")
+    follower = next((r for r in rows if r.name == "follower"), None)
+    if follower is not None and follower.status == "motors disabled" and state == "idle":
+        out.append("The follower's motors are disabled (power-cycled, or its bus came back): press r to enable "
+                   "them, then e to engage.")
     if state == "fault":
         out.append("FOLLOWER FAULT: the follower holds. Support the arm, clear the cause, press r to reset "
                    "(on the real arm a reset removes motor power), then e to engage.")

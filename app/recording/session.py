@@ -479,6 +479,10 @@ class Session:
         if follower.stale:
             self._say(f"cannot engage: follower feedback is stale ({follower.stale_reason})")
             return
+        if not follower.all_enabled:
+            self._say("cannot engage: the follower's motors are not enabled (it was power-cycled or lost its "
+                      "connection) — press r (reset) to enable them")
+            return
         start = np.asarray(follower.joints_rad, dtype=np.float64)
         self.last_command = np.clip(start, self.safety.lo, self.safety.hi)
         self.last_command_gripper = float(follower.gripper_m)
@@ -555,6 +559,21 @@ class Session:
         if self.state not in (SessionState.IDLE, SessionState.ENGAGING, SessionState.TELEOP, SessionState.RECORDING,
                               SessionState.SAVING):
             return
+        engaged = self.state in (SessionState.ENGAGING, SessionState.TELEOP, SessionState.RECORDING,
+                                 SessionState.SAVING)
+        if engaged and not follower.stale and not follower.all_enabled:
+            # Power-cycled, or its bus came back: a disabled arm ignores every command.
+            message = ("the follower's motors are disabled (power-cycled, or its bus came back)"
+                       + ("; episode aborted" if self._episode is not None else "")
+                       + " — press r (reset) to enable them, then engage")
+            if self._episode is not None:
+                self._abort_episode(message)
+            else:
+                self._say(message)
+            self._ramp = None
+            self._record_after_engage = False
+            self.state = SessionState.IDLE
+            return
         faults = follower_faults(follower)
         if not faults:
             return
@@ -577,7 +596,8 @@ class Session:
         self.state = SessionState.FAULT
 
     def _reset(self, follower) -> None:
-        if self.state not in (SessionState.ESTOP, SessionState.FAULT):
+        motors_off = self.state == SessionState.IDLE and not follower.stale and not follower.all_enabled
+        if self.state not in (SessionState.ESTOP, SessionState.FAULT) and not motors_off:
             self._say("reset ignored: no emergency stop or follower fault is active")
             return
         try:
@@ -594,7 +614,8 @@ class Session:
             self.state = SessionState.FAULT
             self._say(f"the follower still reports a fault after the reset ({self._fault}): clear its cause first")
             return
-        cleared = "follower fault" if self.state == SessionState.FAULT else "emergency stop"
+        cleared = {SessionState.FAULT: "follower fault", SessionState.ESTOP: "emergency stop"}.get(
+            self.state, "disabled motors")
         self._fault = None
         self.state = SessionState.IDLE
         self._say(f"{cleared} cleared: the follower is enabled and holds; engage to continue")
