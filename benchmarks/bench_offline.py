@@ -78,7 +78,7 @@ def main() -> int:
     args = parser.parse_args()
 
     from app.datasets.layout import committed_episodes
-    from app.standardize.resample import usable_cpus
+    from app.standardize.executors import usable_cpus
     from app.startup import configure_process
 
     configure_process(log_level=None)

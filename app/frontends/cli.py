@@ -178,14 +178,19 @@ def _selector_from(args, root: Path):
 
 
 def _cmd_resample(args) -> int:
-    from app.standardize.resample import default_worker_count, resample_dataset
+    from app.standardize.errors import ExecutorUnavailableError
+    from app.standardize.resample import check_executor, resample_dataset
 
     try:
+        if args.workers is not None and args.workers < 1:
+            raise ValueError(f"--workers must be at least 1, got {args.workers}")
+        if args.retries is not None and args.retries < 0:
+            raise ValueError(f"--retries must be 0 or more, got {args.retries}")
+        check_executor(args.executor, args.address)  # a missing Ray or a dead address: said before any work
         selector = _selector_from(args, args.src)
-    except ValueError as exc:
+    except (ExecutorUnavailableError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    workers = args.workers or default_worker_count()
     config = load_config(args.config)
     bar = None
 
@@ -204,16 +209,28 @@ def _cmd_resample(args) -> int:
             bar.update(1)
 
     try:
-        result = resample_dataset(args.src, args.dst, selector, workers=workers,
+        result = resample_dataset(args.src, args.dst, selector, workers=args.workers, executor=args.executor,
+                                  address=args.address, retries=args.retries,
                                   vcodec=args.vcodec or config.dataset.video_codec,
                                   crf=args.crf if args.crf is not None else config.dataset.crf,
                                   progress=progress, on_pending=on_pending, video=args.video)
+    except ExecutorUnavailableError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        if bar is not None:
+            bar.close()
+            bar = None
+        print(f"interrupted: {args.dst} keeps the episodes finished so far; rerun the same command to continue",
+              file=sys.stderr)
+        return 130
     finally:
         if bar is not None:
             bar.close()
     ratio = f" ({result.kept_ratio:.1%})" if result.total_frames else ""
+    where = " on Ray" if args.executor == "ray" else ""
     print(f"standardized {len(result.written)} episode(s) ({result.already_done} were already done) with "
-          f"{min(workers, max(1, len(result.written)))} worker(s): kept {result.kept_frames} of "
+          f"{min(result.workers, max(1, len(result.written)))} worker(s){where}: kept {result.kept_frames} of "
           f"{result.total_frames} frames{ratio} in {result.seconds:.1f} s -> {result.dst}")
     return 0
 
@@ -348,7 +365,16 @@ def build_parser() -> argparse.ArgumentParser:
     res.add_argument("dst", type=Path, metavar="DST_ROOT", help="standardized copy (created, or continued)")
     _add_selection_options(res)
     res.add_argument("--workers", type=int, default=None,
-                     help="worker processes, each copying one episode (default: one per two usable CPUs)")
+                     help="episodes built at once: pool processes or Ray tasks (default: one per two CPUs of "
+                          "this machine, or of the Ray cluster)")
+    res.add_argument("--executor", choices=("pool", "ray"), default="pool",
+                     help="where episodes are built: a process pool on this machine (default) or Ray tasks "
+                          "(needs isr-teleop[cluster])")
+    res.add_argument("--address", default=None,
+                     help="with --executor ray: 'auto' (the cluster this machine is part of), HOST:PORT of the head "
+                          "node or ray://HOST:PORT; default: a new local Ray instance")
+    res.add_argument("--retries", type=int, default=None, metavar="N",
+                     help="tries after a failed one, per episode (default: 2 with Ray, 0 with the pool)")
     res.add_argument("--video", choices=("auto", "reencode"), default="auto",
                      help="auto (default): copy the kept frames' packets where the source videos are all-intra "
                           "(no decoding, no quality loss; their codec is kept), re-encode the rest; reencode: "

@@ -23,3 +23,20 @@ class MissingFeatureError(SourceDatasetError):
 
 class DestinationError(DatasetError):
     """The destination holds something else than a standardized copy of this source."""
+
+
+class StagingNotSharedError(DatasetError):
+    """A worker does not see the source or the staging directory: the storage is not shared."""
+
+
+class EpisodeFailedError(DatasetError):
+    """One episode's standardized copy failed for good (after its retries); the run stopped there."""
+
+    def __init__(self, message: str, *, episode_index: int, attempts: int) -> None:
+        super().__init__(message)
+        self.episode_index = episode_index
+        self.attempts = attempts
+
+
+class ExecutorUnavailableError(Exception):
+    """The chosen executor cannot run: Ray is not installed, or its cluster cannot be reached."""

@@ -6,15 +6,18 @@ from the same source frames, re-timed to ``frame_index / fps``, ``source_frame_i
 per-episode figures in ``meta/isr.json``.
 
 Parallelism. LeRobot datasets are append-only in episode order, so episode k must be written as the
-destination's k-th episode. With several workers, each worker process standardizes one episode into
-its own one-episode *staging* dataset (beside the destination, same writer), and the parent appends
+destination's k-th episode. With several workers, each worker standardizes one episode into its own
+one-episode *staging* dataset (beside the destination, same writer), and this process appends
 finished staging episodes in order (:mod:`app.datasets.editing`); the appended metadata row is the
 commit point, so a kill is undone by repair and the next run continues from
 :func:`app.standardize.copy.pending_episodes`. Staging datasets are never adopted after a kill: a
 rerun deletes them and recomputes those episodes. (lerobot's own ``aggregate_datasets`` does not
 fit: it creates a new dataset from complete sources in one pass, re-packs video files, and is not
-resumable.) One worker runs in-process with the destination's own writer, no staging. The default
-pool has one worker per two CPUs: a single copy already overlaps decoding with its encoder threads.
+resumable.) Where the workers run is an executor's business (:mod:`app.standardize.executors`): a
+process pool on this machine, or Ray tasks on a local instance or a cluster that shares the
+destination's storage; the per-episode code and the appending are the same for both. One pool
+worker runs in-process with the destination's own writer, no staging. The default is one worker per
+two CPUs: a single copy already overlaps decoding with its encoder threads.
 """
 
 from __future__ import annotations
@@ -23,13 +26,11 @@ import contextlib
 import json
 import logging
 import math
-import multiprocessing as mp
 import os
 import shutil
 import time
-from collections import deque
+import uuid
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -50,9 +51,22 @@ from app.standardize.copy import (
     record_isr_meta,
     standardize_episode,
 )
-from app.standardize.errors import DestinationError, SourceDatasetError, UnsupportedDatasetVersionError
+from app.standardize.errors import (
+    DestinationError,
+    EpisodeFailedError,
+    ExecutorUnavailableError,
+    SourceDatasetError,
+    UnsupportedDatasetVersionError,
+)
+from app.standardize.executors import (
+    DEFAULT_RETRIES,
+    EXECUTORS,
+    EpisodeExecutor,
+    ProcessPoolEpisodeExecutor,
+    StagingJob,
+    default_worker_count,
+)
 from app.standardize.sources import OfflineSelector
-from app.startup import configure_process
 
 logger = logging.getLogger(__name__)
 
@@ -194,24 +208,6 @@ def destination_lock(dst: Path):
             fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
 
 
-def usable_cpus() -> int:
-    """Processes the machine can run at once (CPU affinity, not the host's core count)."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:
-        return max(1, os.cpu_count() or 1)
-
-
-# One episode being copied keeps about 1.4 cores busy (decoding in the caller's thread, one
-# encoder thread per camera), measured with benchmarks/bench_offline.py: on 2 cores a second
-# worker gained nothing and cost 15 % more CPU, so the pool gets one worker per two CPUs.
-CPUS_PER_WORKER = 2
-
-
-def default_worker_count() -> int:
-    return max(1, usable_cpus() // CPUS_PER_WORKER)
-
-
 # ── appending a finished staging episode ────────────────────────────────────────────────
 
 
@@ -241,6 +237,37 @@ def append_staged_episode(dst: Path, staged: Path, episode_index: int, *, src: P
         raise DestinationError(str(exc)) from None
 
 
+# ── choosing the executor ───────────────────────────────────────────────────────────────
+
+
+def check_executor(name: str, address: str | None) -> None:
+    """Raise ExecutorUnavailableError now, before any file is touched, if `name` cannot run here."""
+    if name not in EXECUTORS:
+        raise ExecutorUnavailableError(f"unknown executor {name!r}; choose one of {', '.join(EXECUTORS)}")
+    if name == "pool":
+        if address is not None:
+            raise ExecutorUnavailableError("--address names a Ray cluster; it needs --executor ray")
+        return
+    from app.standardize.ray_executor import check_ray_available
+
+    check_ray_available(address)
+
+
+def open_executor(name: str, *, workers: int | None, address: str | None = None,
+                  retries: int = 0) -> EpisodeExecutor:
+    """The executor `name` ("pool" or "ray") with `workers` episodes at once (None: its default).
+
+    `retries` is what Ray retries by itself: tasks whose worker or node died. Jobs that raised are
+    resubmitted by :func:`_run_staged`, for every executor alike.
+    """
+    check_executor(name, address)
+    if name == "pool":
+        return ProcessPoolEpisodeExecutor(workers or default_worker_count())
+    from app.standardize.ray_executor import RayEpisodeExecutor  # imports ray: only when asked for
+
+    return RayEpisodeExecutor(workers=workers, address=address, crash_retries=retries)
+
+
 # ── running ─────────────────────────────────────────────────────────────────────────────
 
 
@@ -261,32 +288,6 @@ class ResampleResult:
         return self.kept_frames / self.total_frames if self.total_frames else math.nan
 
 
-def _set_parent_death_signal() -> None:
-    """Linux: a pool worker dies with the parent, so a killed run leaves no writer behind."""
-    try:
-        import ctypes
-        import signal
-
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-
-
-def _worker_init(parent_pid: int) -> None:
-    _set_parent_death_signal()
-    if os.getppid() != parent_pid:  # the parent died before the signal was armed
-        os._exit(1)
-    configure_process(log_level=None)  # the workers' own logging stays as the pool left it
-
-
-def _standardize_into_staging(src: str, staged: str, episode_index: int, selector, vcodec: str,
-                              writer_kwargs: dict, video: str = "auto") -> StandardizedEpisode:
-    shutil.rmtree(staged, ignore_errors=True)
-    return standardize_episode(src, staged, episode_index, selector, vcodec=vcodec, writer_kwargs=writer_kwargs,
-                               copy_as=0, video=video)
-
-
 def staging_root(dst: Path) -> Path:
     """Where workers write their one-episode datasets: beside dst, so moving files is a rename."""
     return dst.parent / f".{dst.name}.staging"
@@ -297,7 +298,10 @@ def resample_dataset(
     dst: str | Path,
     selector: OfflineSelector,
     *,
-    workers: int = 1,
+    workers: int | None = 1,
+    executor: str = "pool",
+    address: str | None = None,
+    retries: int | None = None,
     vcodec: str = "h264",
     crf: int | None = 23,
     progress: Callable[[StandardizedEpisode], None] | None = None,
@@ -306,22 +310,32 @@ def resample_dataset(
 ) -> ResampleResult:
     """Write (or complete) the standardized copy of `src` at `dst`.
 
+    `executor` is where episodes are built: "pool" (processes on this machine; one worker runs
+    in this process) or "ray" (Ray tasks; `address` None starts a local instance, "auto" or
+    HOST:PORT joins a cluster). `workers` episodes are built at once (None: the executor's
+    default). An episode whose build raised is tried again up to `retries` times (None:
+    :data:`app.standardize.executors.DEFAULT_RETRIES`); one that fails for good raises
+    EpisodeFailedError once the episodes before it are appended.
+
     `video`: "auto" copies the kept frames' packets of episodes whose videos are all-intra (their codec
     is kept) and re-encodes the others with `vcodec` / `crf`; "reencode" re-encodes every episode.
 
     `on_pending(pending, already_done)` is called once the work is known; `progress(result)`
-    after each episode is committed, in episode order. An interrupted run (killed, or failed)
-    is continued by calling this again with the same settings.
+    after each episode is committed, in episode order. An interrupted run (killed, failed or
+    Ctrl-C) is continued by calling this again with the same settings.
     """
     src, dst = Path(src).resolve(), Path(dst).resolve()
     start = time.perf_counter()
+    check_executor(executor, address)  # before anything is written: a missing Ray, an unreachable cluster
+    retries = DEFAULT_RETRIES[executor] if retries is None else int(retries)
+    if retries < 0:
+        raise ValueError(f"retries must be >= 0, got {retries}")
     src_info = read_source_info(src)
     settings = selector.settings()
     check_destination(src, dst, src_info, settings)
-    result = ResampleResult(dst=dst, workers=max(1, int(workers)))
+    result = ResampleResult(dst=dst, workers=max(1, int(workers or default_worker_count())))
     with destination_lock(dst):
-        staging = staging_root(dst)
-        shutil.rmtree(staging, ignore_errors=True)  # a killed run's unfinished episodes: redone below
+        shutil.rmtree(staging_root(dst), ignore_errors=True)  # a killed run's unfinished episodes: redone below
         prepare_copy(src, dst, selector)
         pending = pending_episodes(src, dst)
         result.already_done = len(committed_episodes(dst)) if dst.exists() else 0
@@ -339,53 +353,116 @@ def resample_dataset(
                 progress(episode)
 
         try:
-            if result.workers == 1 or len(pending) <= 1:
-                writer_kwargs = {"crf": crf}
-                for k in pending:
-                    committed(standardize_episode(src, dst, k, selector, vcodec=vcodec, writer_kwargs=writer_kwargs,
-                                                  video=video))
-            else:
-                _run_parallel(src, dst, staging, pending, selector, result.workers, vcodec,
-                              {"crf": crf, "encoder_threads": 1}, settings, committed, video)
+            if executor == "pool" and (result.workers == 1 or len(pending) <= 1):
+                _run_in_process(src, dst, pending, selector, retries, vcodec, {"crf": crf}, committed, video)
+            elif pending:
+                # A staging directory of this run's own: a task of a killed earlier run that is still
+                # writing (a cluster notices a dead driver only after a while) cannot touch this run's.
+                staging = staging_root(dst) / f"run-{uuid.uuid4().hex[:12]}"
+                staging.mkdir(parents=True)
+                fsync_dir(staging.parent)
+                jobs = [StagingJob(str(src), str(staging / f"episode-{k:06d}"), k, selector, vcodec,
+                                   {"crf": crf, "encoder_threads": 1}, video) for k in pending]
+                with open_executor(executor, workers=workers, address=address, retries=retries) as running:
+                    result.workers = running.workers
+                    _run_staged(src, dst, jobs, running, retries, settings, committed)
         finally:
             _compact_appended_metadata(dst, len(result.written))
-            shutil.rmtree(staging, ignore_errors=True)
+            shutil.rmtree(staging_root(dst), ignore_errors=True)
     result.seconds = time.perf_counter() - start
     return result
 
 
-def _run_parallel(src: Path, dst: Path, staging: Path, pending: list[int], selector, workers: int, vcodec: str,
-                  writer_kwargs: dict, settings: dict, committed: Callable[[StandardizedEpisode], None],
-                  video: str = "auto") -> None:
-    staging.mkdir(parents=True, exist_ok=True)
-    # Episodes are appended in order: a slow episode holds back the ones after it, so only a
-    # bounded number run ahead (this also bounds the staging disk space).
-    lookahead = 2 * workers
-    queue: deque = deque()
-    upcoming = iter(pending)
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                               initializer=_worker_init, initargs=(os.getpid(),))
-    try:
-        def fill() -> None:
-            while len(queue) < lookahead:
-                k = next(upcoming, None)
-                if k is None:
-                    return
-                staged = staging / f"episode-{k:06d}"
-                queue.append((k, staged, pool.submit(_standardize_into_staging, str(src), str(staged), k,
-                                                     selector, vcodec, writer_kwargs, video)))
+def _failure_message(src: Path, dst: Path, episode_index: int, attempts: int, reason: str) -> str:
+    done = len(committed_episodes(dst)) if (dst / INFO_PATH).exists() else 0
+    tries = "once" if attempts == 1 else f"{attempts} times"
+    return (f"episode {episode_index} of {src} could not be standardized (failed {tries}; last: {reason}). "
+            f"{dst} keeps its {done} finished episode(s); rerun the same command to continue from episode "
+            f"{episode_index}")
 
+
+def _episode_failed(src: Path, dst: Path, episode_index: int, attempts: int, reason: str,
+                    cause: BaseException) -> EpisodeFailedError:
+    error = EpisodeFailedError(_failure_message(src, dst, episode_index, attempts, reason),
+                               episode_index=episode_index, attempts=attempts)
+    error.__cause__ = cause
+    return error
+
+
+def _run_in_process(src: Path, dst: Path, pending: list[int], selector, retries: int, vcodec: str,
+                    writer_kwargs: dict, committed: Callable[[StandardizedEpisode], None], video: str) -> None:
+    """One worker: each episode written straight into `dst` by its own writer session, no staging."""
+    for k in pending:
+        for attempt in range(1, retries + 2):
+            try:
+                episode = standardize_episode(src, dst, k, selector, vcodec=vcodec, writer_kwargs=writer_kwargs,
+                                              video=video)
+                break
+            except Exception as exc:  # noqa: BLE001 - reported as this episode's failure, with its cause
+                reason = f"{type(exc).__name__}: {exc}"
+                if attempt > retries:
+                    raise _episode_failed(src, dst, k, attempt, reason, exc) from exc
+                logger.warning("episode %d failed (%s); retrying (attempt %d of %d)", k, reason, attempt + 1,
+                               retries + 1)
+                prepare_copy(src, dst, selector)  # undo what the failed attempt left
+        committed(episode)
+
+
+def _run_staged(src: Path, dst: Path, jobs: list[StagingJob], executor: EpisodeExecutor, retries: int,
+                settings: dict, committed: Callable[[StandardizedEpisode], None]) -> None:
+    """Build `jobs` on `executor` and append each finished one in episode order.
+
+    Episodes are appended in order: a slow episode holds back the ones after it, so only a
+    bounded number run or wait ahead of the next one to append (this also bounds the staging disk
+    space). A job that raised is resubmitted up to `retries` times (crashes are the executor's to
+    retry); when one fails for good, the episodes before it are still appended, then the run stops
+    with an EpisodeFailedError naming it.
+    """
+    lookahead = 2 * executor.workers
+    upcoming = iter(jobs)
+    in_flight = 0
+    finished: dict[int, StandardizedEpisode] = {}
+    attempts: dict[int, int] = {}
+    failed: dict[int, tuple[str, BaseException]] = {}  # episode -> (reason, error), failed for good
+
+    def fill() -> None:
+        nonlocal in_flight
+        while not failed and in_flight < executor.max_in_flight and in_flight + len(finished) < lookahead:
+            job = next(upcoming, None)
+            if job is None:
+                return
+            attempts[job.episode_index] = 1
+            executor.submit(job)
+            in_flight += 1
+
+    fill()
+    for job in jobs:
+        k = job.episode_index
+        while k not in finished:
+            if k in failed:
+                reason, error = failed[k]
+                raise _episode_failed(src, dst, k, attempts[k], reason, error) from error
+            done_job, outcome = executor.next_finished()
+            in_flight -= 1
+            done_k = done_job.episode_index
+            if not isinstance(outcome, BaseException):
+                finished[done_k] = outcome
+                continue
+            reason = executor.describe_error(outcome)
+            if attempts[done_k] <= retries and executor.may_retry(outcome):
+                attempts[done_k] += 1
+                logger.warning("episode %d failed (%s); retrying (attempt %d of %d)", done_k, reason,
+                               attempts[done_k], retries + 1)
+                executor.submit(done_job)
+                in_flight += 1
+            else:
+                failed[done_k] = (reason, outcome)  # the episodes before it are still appended
+        episode = finished.pop(k)
+        append_staged_episode(dst, Path(job.staged), k, src=src, settings=settings)
+        if k > 0:
+            record_isr_meta(dst, src, k, episode.kept, episode.total, episode.info)
+        committed(replace(episode, saved=None))
         fill()
-        while queue:
-            k, staged, future = queue.popleft()
-            episode = future.result()
-            append_staged_episode(dst, staged, k, src=src, settings=settings)
-            if k > 0:
-                record_isr_meta(dst, src, k, episode.kept, episode.total, episode.info)
-            committed(replace(episode, saved=None))
-            fill()
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _compact_appended_metadata(dst: Path, appended: int) -> None:
