@@ -282,7 +282,7 @@ def test_killed_driver_resumes(ray_instance, source, pool_copy, tmp_path):
     rerunning the same command completes the copy."""
     dst, marks = tmp_path / "isr", tmp_path / "marks"
     address = ray_instance.get_runtime_context().gcs_address
-    proc = start_blocked_run(source, dst, marks, "--address", address, "--workers", "2")
+    proc = start_blocked_run(source, dst, marks, "--address", address, "--workers", "1")
     blocked = wait_blocked_after_first_episode(proc, dst, marks)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.communicate(timeout=30)

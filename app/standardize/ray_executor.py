@@ -114,8 +114,13 @@ class RayEpisodeExecutor(EpisodeExecutor):
         self._owns_connection = not ray.is_initialized()
         if self._owns_connection:
             self._connect(address, workers)
-        self.cpus_per_task = self._cpus_per_task()
-        cluster_cpus = int(ray.cluster_resources().get("CPU", 0))
+        try:
+            self.cpus_per_task = self._cpus_per_task()
+            cluster_cpus = int(ray.cluster_resources().get("CPU", 0))
+        except BaseException:
+            if self._owns_connection:
+                ray.shutdown()
+            raise
         self.workers = max(1, int(workers) if workers else cluster_cpus // self.cpus_per_task)
         self._task = ray.remote(_standardize_on_worker)
         self._task_options = {"num_cpus": self.cpus_per_task, "max_retries": int(crash_retries),

@@ -282,6 +282,9 @@ class ResampleResult:
     total_frames: int = 0
     seconds: float = 0.0
     workers: int = 1
+    # Of `seconds`, the time this process spent appending staging copies: appends are serial, so
+    # however many workers there are, a run cannot go faster than one episode per this much / written.
+    append_seconds: float = 0.0
 
     @property
     def kept_ratio(self) -> float:
@@ -365,7 +368,7 @@ def resample_dataset(
                                    {"crf": crf, "encoder_threads": 1}, video) for k in pending]
                 with open_executor(executor, workers=workers, address=address, retries=retries) as running:
                     result.workers = running.workers
-                    _run_staged(src, dst, jobs, running, retries, settings, committed)
+                    _run_staged(src, dst, jobs, running, retries, settings, committed, result)
         finally:
             _compact_appended_metadata(dst, len(result.written))
             shutil.rmtree(staging_root(dst), ignore_errors=True)
@@ -409,7 +412,7 @@ def _run_in_process(src: Path, dst: Path, pending: list[int], selector, retries:
 
 
 def _run_staged(src: Path, dst: Path, jobs: list[StagingJob], executor: EpisodeExecutor, retries: int,
-                settings: dict, committed: Callable[[StandardizedEpisode], None]) -> None:
+                settings: dict, committed: Callable[[StandardizedEpisode], None], result: ResampleResult) -> None:
     """Build `jobs` on `executor` and append each finished one in episode order.
 
     Episodes are appended in order: a slow episode holds back the ones after it, so only a
@@ -458,9 +461,11 @@ def _run_staged(src: Path, dst: Path, jobs: list[StagingJob], executor: EpisodeE
             else:
                 failed[done_k] = (reason, outcome)  # the episodes before it are still appended
         episode = finished.pop(k)
+        appending = time.perf_counter()
         append_staged_episode(dst, Path(job.staged), k, src=src, settings=settings)
         if k > 0:
             record_isr_meta(dst, src, k, episode.kept, episode.total, episode.info)
+        result.append_seconds += time.perf_counter() - appending
         committed(replace(episode, saved=None))
         fill()
 
