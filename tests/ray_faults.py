@@ -21,27 +21,28 @@ from app.standardize.sources import OfflineSelector
 
 @dataclass(frozen=True)
 class FailingSelector(OfflineSelector):
-    """The first `failures` attempts at episode `episode` fail: `how` = "raise" raises,
-    "exit" kills the worker process. Each attempt claims a numbered file under `marks`."""
+    """`faults` is ((episode, how, failures), ...): the first `failures` attempts at `episode` fail,
+    by raising (`how` = "raise") or by killing the worker process ("exit"). Each attempt claims a
+    numbered file under `marks`."""
 
-    episode: int = 0
-    failures: int = 0
-    how: str = "raise"
+    faults: tuple = ()
     marks: str = ""
 
     def __call__(self, episode):
-        if episode.episode_index == self.episode:
+        for index, how, failures in self.faults:
+            if episode.episode_index != index:
+                continue
             attempt = 1
             while True:
                 try:
-                    os.close(os.open(Path(self.marks) / f"attempt-{attempt}", os.O_CREAT | os.O_EXCL))
+                    os.close(os.open(Path(self.marks) / f"episode-{index}-attempt-{attempt}", os.O_CREAT | os.O_EXCL))
                     break
                 except FileExistsError:
                     attempt += 1
-            if attempt <= self.failures:
-                if self.how == "exit":
+            if attempt <= failures:
+                if how == "exit":
                     os._exit(3)
-                raise RuntimeError(f"injected failure {attempt} of episode {self.episode}")
+                raise RuntimeError(f"injected failure {attempt} of episode {index}")
         return super().__call__(episode)
 
 
@@ -68,8 +69,8 @@ def with_fault(selector: OfflineSelector, kind: type, marks: Path, **fields) -> 
                 marks=str(marks), **fields)
 
 
-def attempts_made(marks: Path) -> int:
-    return len(list(Path(marks).glob("attempt-*")))
+def attempts_made(marks: Path, episode: int) -> int:
+    return len(list(Path(marks).glob(f"episode-{episode}-attempt-*")))
 
 
 def _main(argv: list[str]) -> int:

@@ -21,7 +21,6 @@ import numpy as np
 import pytest
 from recording_helpers import wait_until
 
-from app.config import load_config
 from app.datasets.features import build_features, image_key
 from app.datasets.layout import (
     committed_episodes,
@@ -36,8 +35,8 @@ from app.frontends.cli import main
 from app.standardize.errors import EpisodeFailedError, ExecutorUnavailableError
 from app.standardize.ray_executor import TASK_NAME_PREFIX
 from app.standardize.resample import resample_dataset, staging_root
-from app.standardize.sources import OfflineSelector, make_selector, resolve_position_source
 from ray_faults import FailingSelector, attempts_made, with_fault
+from synthetic_datasets import default_offline_selector
 
 REPO = Path(__file__).resolve().parents[1]
 CAMERAS = ("front", "wrist")
@@ -64,8 +63,10 @@ def build_small_rig_dataset(root: Path, *, episodes: int = EPISODES, frames: int
     operator = SyntheticOperator(seed=seed, idle_s=1.0, duration_scale=0.3, kinematics=kinematics)
     cameras = {name: SimCameraSource(name, lambda: (np.zeros(6), 0.0), width=256, height=192, kinematics=kinematics)
                for name in CAMERAS}
+    # A keyframe every 2 frames (lerobot's default): the copies decode and re-encode, the work a
+    # cluster is for (all-intra sources are copied by packet, through the same code path).
     writer = EpisodeDatasetWriter(root, fps=FPS, features=build_features(CAMERAS, HEIGHT, WIDTH), encoder_threads=1,
-                                  crf=23)
+                                  crf=23, gop=2)
     for k in range(episodes):
         window = operator.episode_schedule(k)
         writer.open()
@@ -97,10 +98,6 @@ def source(tmp_path_factory) -> Path:
     return build_small_rig_dataset(tmp_path_factory.mktemp("rig") / "raw")
 
 
-def selector_for(src: Path) -> OfflineSelector:
-    return make_selector(load_config().isr, resolve_position_source(read_info(src)["features"]))
-
-
 # ── the Ray instance ────────────────────────────────────────────────────────────────────
 
 
@@ -128,7 +125,7 @@ def ray_instance():
 def pool_copy(source, tmp_path_factory) -> Path:
     """The reference: the process pool's copy with two workers (through staging, as Ray's is)."""
     dst = tmp_path_factory.mktemp("pool") / "isr"
-    result = resample_dataset(source, dst, selector_for(source), workers=2, executor="pool")
+    result = resample_dataset(source, dst, default_offline_selector(source), workers=2, executor="pool")
     assert result.written == list(range(EPISODES))
     return dst
 
@@ -193,39 +190,33 @@ def resample_tasks_running() -> list[int]:
 
 def test_ray_copy_equals_the_pool_copy(ray_instance, source, pool_copy, tmp_path):
     dst = tmp_path / "isr"
-    result = resample_dataset(source, dst, selector_for(source), workers=2, executor="ray")
+    result = resample_dataset(source, dst, default_offline_selector(source), workers=2, executor="ray")
     assert result.written == list(range(EPISODES)) and result.workers == 2
     assert_same_copy(dst, pool_copy)
     # Nothing left to do: a second run writes nothing (and needs no task).
-    again = resample_dataset(source, dst, selector_for(source), workers=2, executor="ray")
+    again = resample_dataset(source, dst, default_offline_selector(source), workers=2, executor="ray")
     assert again.written == [] and again.already_done == EPISODES
 
 
-def test_a_task_that_raises_is_retried(ray_instance, source, pool_copy, tmp_path):
+def test_failed_tasks_are_retried(ray_instance, source, pool_copy, tmp_path):
+    """Episode 1's worker dies on the first attempt (Ray retries it: max_retries); episode 2 raises
+    on the first attempt (the driver resubmits it). The copy is the same."""
     marks = tmp_path / "marks"
-    selector = with_fault(selector_for(source), FailingSelector, marks, episode=2, failures=1)
+    selector = with_fault(default_offline_selector(source), FailingSelector, marks,
+                          faults=((1, "exit", 1), (2, "raise", 1)))
     result = resample_dataset(source, tmp_path / "isr", selector, workers=2, executor="ray", retries=1)
     assert result.written == list(range(EPISODES))
-    assert attempts_made(marks) == 2
-    assert_same_copy(tmp_path / "isr", pool_copy)
-
-
-def test_a_crashed_worker_is_retried_by_ray(ray_instance, source, pool_copy, tmp_path):
-    marks = tmp_path / "marks"
-    selector = with_fault(selector_for(source), FailingSelector, marks, episode=1, failures=1, how="exit")
-    result = resample_dataset(source, tmp_path / "isr", selector, workers=2, executor="ray", retries=1)
-    assert result.written == list(range(EPISODES))
-    assert attempts_made(marks) == 2
+    assert attempts_made(marks, 1) == 2 and attempts_made(marks, 2) == 2
     assert_same_copy(tmp_path / "isr", pool_copy)
 
 
 def test_a_task_failing_for_good_is_named_and_the_run_resumes(ray_instance, source, pool_copy, tmp_path, capsys):
     dst, marks = tmp_path / "isr", tmp_path / "marks"
-    selector = with_fault(selector_for(source), FailingSelector, marks, episode=2, failures=99)
+    selector = with_fault(default_offline_selector(source), FailingSelector, marks, faults=((2, "raise", 99),))
     with pytest.raises(EpisodeFailedError) as failure:
         resample_dataset(source, dst, selector, workers=2, executor="ray", retries=2)
     message = str(failure.value)
-    assert failure.value.episode_index == 2 and failure.value.attempts == 3 and attempts_made(marks) == 3
+    assert failure.value.episode_index == 2 and failure.value.attempts == 3 and attempts_made(marks, 2) == 3
     assert "episode 2 of" in message and "failed 3 times" in message
     assert "RuntimeError: injected failure 3 of episode 2" in message
     assert "keeps its 2 finished episode(s)" in message and "rerun the same command" in message
@@ -241,7 +232,7 @@ def test_a_task_failing_for_good_is_named_and_the_run_resumes(ray_instance, sour
 
 def test_failure_is_named_by_the_command_line(ray_instance, source, tmp_path, capsys, monkeypatch):
     marks = tmp_path / "marks"
-    failing = with_fault(selector_for(source), FailingSelector, marks, episode=0, failures=99)
+    failing = with_fault(default_offline_selector(source), FailingSelector, marks, faults=((0, "raise", 99),))
     monkeypatch.setattr("app.frontends.cli._selector_from", lambda args, root: failing)
     code = main(["resample", str(source), str(tmp_path / "isr"), "--executor", "ray", "--retries", "1",
                  "--no-progress"])
@@ -255,7 +246,9 @@ def test_failure_is_named_by_the_command_line(ray_instance, source, tmp_path, ca
 def start_blocked_run(source: Path, dst: Path, marks: Path, *extra: str) -> subprocess.Popen:
     """`isr-teleop resample SRC DST --executor ray` in its own process group (as a terminal runs
     it), its selector blocking inside episode 1."""
-    env = dict(os.environ, HF_HUB_OFFLINE="1", PYTHONUNBUFFERED="1", PYTHONPATH=str(REPO))
+    # The script runs from tests/: this checkout's packages first, as for `python -m app` from it.
+    path = os.pathsep.join([str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])])
+    env = dict(os.environ, HF_HUB_OFFLINE="1", PYTHONUNBUFFERED="1", PYTHONPATH=path)
     return subprocess.Popen(
         [sys.executable, str(REPO / "tests" / "ray_faults.py"), "block", "1", str(marks), "--", "resample", str(source),
          str(dst), "--executor", "ray", "--no-progress", *extra],
@@ -292,7 +285,7 @@ def test_killed_driver_resumes(ray_instance, source, pool_copy, tmp_path):
                what="Ray to end the killed driver's tasks")
     assert len(committed_episodes(dst)) == 1
 
-    result = resample_dataset(source, dst, selector_for(source), workers=2, executor="ray")
+    result = resample_dataset(source, dst, default_offline_selector(source), workers=2, executor="ray")
     assert result.already_done == 1 and result.written == list(range(1, EPISODES))
     assert_same_copy(dst, pool_copy)
 
@@ -312,7 +305,7 @@ def test_ctrl_c_cancels_the_tasks_and_leaves_a_resumable_copy(ray_instance, sour
     wait_until(lambda: not process_alive(blocked), 30, what="the cancelled task's worker to end")
     assert len(committed_episodes(dst)) == 1 and not staging_root(dst).exists()
 
-    result = resample_dataset(source, dst, selector_for(source), workers=2, executor="ray")
+    result = resample_dataset(source, dst, default_offline_selector(source), workers=2, executor="ray")
     assert result.already_done == 1 and result.written == list(range(1, EPISODES))
     assert_same_copy(dst, pool_copy)
 
@@ -327,7 +320,7 @@ def test_missing_ray_names_the_extra(source, tmp_path, capsys, monkeypatch):
     assert code == 2 and "--executor ray needs Ray" in err and "pip install 'isr-teleop[cluster]'" in err
     assert not (tmp_path / "isr").exists()
     with pytest.raises(ExecutorUnavailableError, match=r"isr-teleop\[cluster\]"):
-        resample_dataset(source, tmp_path / "isr", selector_for(source), executor="ray")
+        resample_dataset(source, tmp_path / "isr", default_offline_selector(source), executor="ray")
     assert not (tmp_path / "isr").exists()
 
 

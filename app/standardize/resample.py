@@ -44,6 +44,7 @@ from app.datasets.repair import compact_episode_metadata
 from app.datasets.storage import atomic_write_json, fsync_dir
 from app.standardize.copy import (
     ISR_META_PATH,
+    VIDEO_CHOICES,
     StandardizedEpisode,
     pending_episodes,
     prepare_copy,
@@ -333,6 +334,8 @@ def resample_dataset(
     retries = DEFAULT_RETRIES[executor] if retries is None else int(retries)
     if retries < 0:
         raise ValueError(f"retries must be >= 0, got {retries}")
+    if video not in VIDEO_CHOICES:  # said once here, not as every episode's failure
+        raise ValueError(f"video must be one of {', '.join(VIDEO_CHOICES)}, got {video!r}")
     src_info = read_source_info(src)
     settings = selector.settings()
     check_destination(src, dst, src_info, settings)
