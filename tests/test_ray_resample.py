@@ -32,7 +32,8 @@ from app.datasets.layout import (
 )
 from app.datasets.writer import EpisodeDatasetWriter
 from app.frontends.cli import main
-from app.standardize.errors import EpisodeFailedError, ExecutorUnavailableError
+from app.standardize.errors import EpisodeFailedError, ExecutorUnavailableError, StagingNotSharedError
+from app.standardize.executors import StagingJob, build_staging_episode
 from app.standardize.ray_executor import TASK_NAME_PREFIX
 from app.standardize.resample import resample_dataset, staging_root
 from ray_faults import FailingSelector, attempts_made, with_fault
@@ -308,6 +309,23 @@ def test_ctrl_c_cancels_the_tasks_and_leaves_a_resumable_copy(ray_instance, sour
     result = resample_dataset(source, dst, default_offline_selector(source), workers=2, executor="ray")
     assert result.already_done == 1 and result.written == list(range(1, EPISODES))
     assert_same_copy(dst, pool_copy)
+
+
+def test_the_pool_retries_a_raising_episode_too(source, tmp_path):
+    """The retry loop is the executors' common one; with one pool worker it runs in this process."""
+    marks = tmp_path / "marks"
+    selector = with_fault(default_offline_selector(source), FailingSelector, marks, faults=((1, "raise", 1),))
+    result = resample_dataset(source, tmp_path / "isr", selector, workers=1, executor="pool", retries=1)
+    assert result.written == list(range(EPISODES)) and attempts_made(marks, 1) == 2
+    assert len(committed_episodes(tmp_path / "isr")) == EPISODES
+
+
+def test_a_worker_that_does_not_see_the_storage_names_its_host(source, tmp_path):
+    job = StagingJob(str(source), str(tmp_path / "not-shared" / "episode-000000"), 0,
+                     default_offline_selector(source), "h264")
+    with pytest.raises(StagingNotSharedError, match=rf"staging directory {tmp_path / 'not-shared'} does not exist "
+                                                    rf"on worker host {socket.gethostname()}.*shared storage"):
+        build_staging_episode(job)
 
 
 # ── bad input ───────────────────────────────────────────────────────────────────────────

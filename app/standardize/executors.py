@@ -24,6 +24,7 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from app.datasets.layout import INFO_PATH
 from app.standardize.copy import StandardizedEpisode, standardize_episode
 from app.standardize.errors import StagingNotSharedError
 from app.startup import configure_process
@@ -65,7 +66,7 @@ def check_storage_visible(job: StagingJob) -> None:
     that does not share that file system at the same path finds it missing.
     """
     staging_dir = Path(job.staged).parent
-    for what, path in (("staging directory", staging_dir), ("source dataset", Path(job.src) / "meta" / "info.json")):
+    for what, path in (("staging directory", staging_dir), ("source dataset", Path(job.src) / INFO_PATH)):
         if not path.exists():
             raise StagingNotSharedError(
                 f"episode {job.episode_index}: the {what} {path} does not exist on worker host {socket.gethostname()}; "

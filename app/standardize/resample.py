@@ -74,6 +74,10 @@ logger = logging.getLogger(__name__)
 
 # Metadata files merged once a run appended more than this many (as the recorder's writer does).
 _COMPACT_AFTER_FILES = 20
+# Every append reads every meta/episodes file (a few ms each for their wide footers), and each
+# append adds one: a long run merges them as it goes, into files of up to this many episodes, so
+# their number stays about episodes / this instead of growing with every episode.
+_ROWS_PER_META_FILE = 1000
 
 
 # ── checks ──────────────────────────────────────────────────────────────────────────────
@@ -373,7 +377,8 @@ def resample_dataset(
                     result.workers = running.workers
                     _run_staged(src, dst, jobs, running, retries, settings, committed, result)
         finally:
-            _compact_appended_metadata(dst, len(result.written))
+            if len(result.written) > _COMPACT_AFTER_FILES:
+                _compact_appended_metadata(dst)
             shutil.rmtree(staging_root(dst), ignore_errors=True)
     result.seconds = time.perf_counter() - start
     return result
@@ -468,20 +473,24 @@ def _run_staged(src: Path, dst: Path, jobs: list[StagingJob], executor: EpisodeE
         append_staged_episode(dst, Path(job.staged), k, src=src, settings=settings)
         if k > 0:
             record_isr_meta(dst, src, k, episode.kept, episode.total, episode.info)
+        if (len(result.written) + 1) % _COMPACT_AFTER_FILES == 0:
+            _compact_appended_metadata(dst)
         result.append_seconds += time.perf_counter() - appending
         committed(replace(episode, saved=None))
         fill()
 
 
-def _compact_appended_metadata(dst: Path, appended: int) -> None:
-    """Merge the small meta/episodes files this run added, as the recorder's writer does on open."""
-    if appended <= _COMPACT_AFTER_FILES or not (dst / "meta" / "episodes").exists():
+def _compact_appended_metadata(dst: Path) -> None:
+    """Merge the trailing meta/episodes files (into files of up to :data:`_ROWS_PER_META_FILE`
+    episodes) once there are more than :data:`_COMPACT_AFTER_FILES` of them."""
+    if not (dst / "meta" / "episodes").exists():
         return
     files = sorted({row["_meta_file"] for row in committed_episodes(dst)},
                    key=lambda p: (int(p.parent.name.split("-")[1]), int(p.stem.split("-")[1])))
-    tail = []
+    tail, rows = [], 0
     for path in reversed(files):
-        if pq.read_metadata(path).num_rows >= _COMPACT_AFTER_FILES:
+        rows += pq.read_metadata(path).num_rows
+        if rows > _ROWS_PER_META_FILE:
             break
         tail.append(path)
     if len(tail) > _COMPACT_AFTER_FILES:
