@@ -217,7 +217,8 @@ def test_a_task_failing_for_good_is_named_and_the_run_resumes(ray_instance, sour
     with pytest.raises(EpisodeFailedError) as failure:
         resample_dataset(source, dst, selector, workers=2, executor="ray", retries=2)
     message = str(failure.value)
-    assert failure.value.episode_index == 2 and failure.value.attempts == 3 and attempts_made(marks, 2) == 3
+    assert failure.value.episode_index == 2 and failure.value.attempts == 3, message
+    assert attempts_made(marks, 2) == 3, message
     assert "episode 2 of" in message and "failed 3 times" in message
     assert "RuntimeError: injected failure 3 of episode 2" in message
     assert "keeps its 2 finished episode(s)" in message and "rerun the same command" in message
@@ -226,8 +227,9 @@ def test_a_task_failing_for_good_is_named_and_the_run_resumes(ray_instance, sour
 
     # The same command (here: the same settings, without the fault) continues from episode 2.
     code = main(["resample", str(source), str(dst), "--executor", "ray", "--workers", "2", "--no-progress"])
-    assert code == 0
-    assert f"2 episode(s) already standardized; {EPISODES - 2} to go" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert code == 0, err
+    assert f"2 episode(s) already standardized; {EPISODES - 2} to go" in err
     assert_same_copy(dst, pool_copy)
 
 
