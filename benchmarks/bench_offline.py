@@ -123,7 +123,7 @@ def run_resample(src: Path, dst: Path, workers: int, executor: str = "pool") -> 
     cpu = max((after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), sampled)
     if proc.returncode != 0:
         raise SystemExit(f"resample failed ({proc.returncode}):\n{stdout}\n{stderr}")
-    appending = re.search(r"appending (\d+) ms per episode", stdout)
+    appending = re.search(r"appending (\d+) ms per episode", stdout)  # the median
     return seconds, cpu, " ".join(["isr-teleop", *command[3:]]), float(appending.group(1)) if appending else None
 
 
@@ -246,9 +246,9 @@ def main() -> int:
               f"{r['cpu_seconds']:.1f} | {r['episodes_per_s']:.2f} | {r['frames_per_s']:.0f} | "
               f"{one['seconds'] / r['seconds']:.2f}x | {versus} | {versus_pool} | {append} |")
     print("\nCPU time is that of the command and every process under it (pool workers; the Ray instance it "
-          "started and its workers). Append: the driver's time to append one finished staging copy; appends are "
-          "serial, so no number of workers makes a run faster than 1000 / append episodes/s (\"in place\": one "
-          "pool worker writes the copy directly).")
+          "started and its workers). Append: the driver's median time to append one finished staging copy; "
+          "appends are serial, so no number of workers makes a run faster than 1000 / append episodes/s "
+          "(\"in place\": one pool worker writes the copy directly).")
     if startup is not None:
         print(f"\nRay's fixed cost (local instance, best of {args.repeats}, a fresh process each): start "
               f"{startup['start_s']:.1f} s, first no-op task {startup['first_task_s']:.1f} s (a new worker process), "

@@ -229,8 +229,8 @@ def _cmd_resample(args) -> int:
             bar.close()
     ratio = f" ({result.kept_ratio:.1%})" if result.total_frames else ""
     where = " on Ray" if args.executor == "ray" else ""
-    appending = (f" (appending {1000 * result.append_seconds / len(result.written):.0f} ms per episode)"
-                 if result.append_seconds and result.written else "")
+    appending = (f" (appending {1000 * result.median_append_seconds:.0f} ms per episode, median)"
+                 if result.append_seconds else "")
     print(f"standardized {len(result.written)} episode(s) ({result.already_done} were already done) with "
           f"{min(result.workers, max(1, len(result.written)))} worker(s){where}: kept {result.kept_frames} of "
           f"{result.total_frames} frames{ratio} in {result.seconds:.1f} s{appending} -> {result.dst}")

@@ -141,7 +141,8 @@ class RayEpisodeExecutor(EpisodeExecutor):
             else:
                 ray.init(address=address, logging_level=logging.WARNING)
         except Exception as exc:  # noqa: BLE001 - whatever Ray says, in one line
-            where = "start a local Ray instance" if address in (None, "local") else f"connect to the Ray cluster at {address}"
+            where = ("start a local Ray instance" if address in (None, "local")
+                     else f"connect to the Ray cluster at {address}")
             raise ExecutorUnavailableError(f"could not {where}: {exc}") from None
 
     def _cpus_per_task(self) -> int:

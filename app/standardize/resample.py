@@ -28,6 +28,7 @@ import logging
 import math
 import os
 import shutil
+import statistics
 import time
 import uuid
 from collections.abc import Callable
@@ -287,9 +288,13 @@ class ResampleResult:
     total_frames: int = 0
     seconds: float = 0.0
     workers: int = 1
-    # Of `seconds`, the time this process spent appending staging copies: appends are serial, so
-    # however many workers there are, a run cannot go faster than one episode per this much / written.
-    append_seconds: float = 0.0
+    # Seconds this process spent appending each staging copy: appends are serial, so however many
+    # workers there are, a run cannot go faster than one episode per typical append.
+    append_seconds: list[float] = field(default_factory=list)
+
+    @property
+    def median_append_seconds(self) -> float:
+        return float(statistics.median(self.append_seconds)) if self.append_seconds else math.nan
 
     @property
     def kept_ratio(self) -> float:
@@ -475,7 +480,7 @@ def _run_staged(src: Path, dst: Path, jobs: list[StagingJob], executor: EpisodeE
             record_isr_meta(dst, src, k, episode.kept, episode.total, episode.info)
         if (len(result.written) + 1) % _COMPACT_AFTER_FILES == 0:
             _compact_appended_metadata(dst)
-        result.append_seconds += time.perf_counter() - appending
+        result.append_seconds.append(time.perf_counter() - appending)
         committed(replace(episode, saved=None))
         fill()
 
