@@ -1,11 +1,14 @@
 """`isr-teleop resample --executor ray` on a local Ray instance: the copy equals the process pool's
 (data and metadata byte for byte, video frame for frame), a killed driver resumes, Ctrl-C cancels
 the tasks and leaves a resumable destination, a task that raises is retried and then named, a
-crashed worker is retried by Ray, and a missing Ray or an unreachable cluster is said at once.
+crashed worker is retried by Ray, a worker that does not see the storage says so, and a missing Ray
+or an unreachable cluster is said at once.
 
-One Ray instance serves the whole file (started once per test session: it costs seconds). The
-source datasets are small simulated-rig recordings: the synthetic operator's motions, both cameras
-rendered, 3 episodes of 60 frames at 64x48 pixels.
+One Ray instance serves the whole file (started once per test session: it costs seconds); the two
+command-line runs that are killed or interrupted start in their own processes (one of them starts
+its own local instance, as the command does by default). The source dataset is a small
+simulated-rig recording: the synthetic operator's motions, both cameras rendered, 3 episodes of 60
+frames at 64x48 pixels.
 """
 
 from __future__ import annotations
