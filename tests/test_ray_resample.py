@@ -105,9 +105,10 @@ def source(tmp_path_factory) -> Path:
 # ── the Ray instance ────────────────────────────────────────────────────────────────────
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def ray_instance():
-    """One local Ray instance for the session. Four logical CPUs on this 2-core machine: a task asks
+    """One local Ray instance for this module (shut down after it: idle Ray workers would take CPU
+    from the tests that follow). Four logical CPUs on this 2-core machine: a task asks
     for two (as an episode keeps about 1.4 cores busy), so two tasks run at once, as with
     --workers 2 on a local instance. A small object store: tasks return a few kB."""
     import ray
