@@ -92,7 +92,8 @@ def video_stamps(dataset_dir: Path, episode_index: int, key: str) -> list[int]:
 
 def write_sim_config(path: Path, root: Path, channel: str) -> Path:
     """config/sim.toml on its own CAN channel, socket and sim-rig directory, datasets under
-    ``root``/crash, the synthetic operator recording short episodes on its own (idle 1 s, 3x speed)."""
+    ``root``/crash, the synthetic operator recording short episodes on its own (idle 1 s, 3x speed),
+    both cameras at 320x240 (a quarter of the rendering and encoding)."""
     text = (REPO / "config" / "sim.toml").read_text()  # this tree's, which its daemon (cwd REPO) runs with
     replacements = {
         r'^channel = .*$': f'channel = "{channel}"',
@@ -107,6 +108,9 @@ def write_sim_config(path: Path, root: Path, channel: str) -> Path:
     for pattern, value in replacements.items():
         text, n = re.subn(pattern, value, text, count=1, flags=re.M)
         assert n == 1, pattern
+    for pattern, value in {r"^width = 640$": "width = 320", r"^height = 480$": "height = 240"}.items():
+        text, n = re.subn(pattern, value, text, flags=re.M)
+        assert n == 2, pattern  # both cameras
     path.write_text(text)
     return path
 

@@ -27,7 +27,10 @@ def _read_lines(sock: socket.socket, count: int) -> list[dict]:
     reader = sock.makefile("rb")
     out = []
     while len(out) < count:
-        line = reader.readline()
+        try:
+            line = reader.readline()
+        except ConnectionResetError:  # closed by the server with our request unread: nothing more
+            break
         if not line:
             break
         out.append(json.loads(line))
@@ -131,7 +134,10 @@ def test_a_hundred_clients_at_once_are_served_or_refused_and_the_socket_goes_on(
         for _ in range(100):
             socks.append(_connect(daemon.socket_path))
         for sock in socks:
-            sock.sendall(b'{"cmd": "status"}\n')
+            try:
+                sock.sendall(b'{"cmd": "status"}\n')
+            except (BrokenPipeError, ConnectionResetError):
+                pass  # a refused one the server has already closed; its refusal is still there to read
         answers = []
         for sock in socks:
             message = _read_lines(sock, 1)

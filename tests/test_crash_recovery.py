@@ -56,7 +56,7 @@ def test_sigkill_at_random_moments_loses_nothing_completed(tmp_path, seed):
 def small_tmpfs(tmp_path):
     mount_point = tmp_path / "small"
     mount_point.mkdir()
-    result = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(mount_point)],
+    result = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1500k", "tmpfs", str(mount_point)],
                             capture_output=True, text=True)
     if result.returncode != 0:
         pytest.skip(f"cannot mount a small tmpfs here ({result.stderr.strip() or 'mount failed'}); "
@@ -71,7 +71,7 @@ def test_full_disk_gives_a_clear_error_and_keeps_saved_episodes(small_tmpfs):
     from app.recording.session import Session, SessionState
 
     config = sim_config(small_tmpfs)
-    session = Session(config)
+    session = Session(config, standardized_copies=False)  # the raw dataset is what fills the disk here
     saved_before_failure = 0
     failure = None
     try:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
+import random
 import shutil
 import signal
 import time
@@ -22,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from recording_helpers import wait_until
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
@@ -168,11 +170,13 @@ def forkserver():
     return ctx
 
 
-def run_child(ctx, target, *args, timeout_s: float = 60.0, kill_after_s: float | None = None) -> int:
+def run_child(ctx, target, *args, timeout_s: float = 60.0, kill_when=None, then_s: float = 0.0) -> int:
+    """Runs ``target`` in a child; with ``kill_when``, SIGKILLs it ``then_s`` after that predicate holds."""
     process = ctx.Process(target=target, args=args)
     process.start()
-    if kill_after_s is not None:
-        time.sleep(kill_after_s)
+    if kill_when is not None:
+        wait_until(lambda: kill_when() or not process.is_alive(), timeout_s, what=f"{target.__name__} to get going")
+        time.sleep(then_s)  # the arbitrary moment, after the condition
         os.kill(process.pid, signal.SIGKILL)
     process.join(timeout_s)
     if process.is_alive():
@@ -268,9 +272,17 @@ def test_sigkill_in_the_very_first_episode(stage, tmp_path, forkserver):
 
 def test_sigkill_from_outside_at_an_arbitrary_moment(tmp_path, forkserver):
     root = tmp_path / "raw"
-    assert run_child(forkserver, child_record_forever, str(root), kill_after_s=3.0) == -signal.SIGKILL
+    def episode_saved() -> bool:
+        try:
+            return json.loads((root / "meta" / "info.json").read_text())["total_episodes"] >= 1
+        except (OSError, ValueError, KeyError):
+            return False  # not written yet, or being written
+
+    # Killed at a moment after its first saved episode, somewhere in the next ones.
+    then_s = random.Random(3).uniform(0.05, 0.6)
+    assert run_child(forkserver, child_record_forever, str(root), kill_when=episode_saved, then_s=then_s) == -signal.SIGKILL
     report = repair_dataset(root)
-    assert report.episodes >= 1, "the child should have finished an episode in 3 s"
+    assert report.episodes >= 1, "an episode the child saved was lost"
     assert_consistent(root, report.episodes, frames_per_episode=15)
     for row in committed_episodes(root):
         assert row["length"] == 15

@@ -90,8 +90,16 @@ def _check_killing_the_tui(tmp_path, daemons: list[int]) -> None:
         client.close()
     assert app.return_code == 0
     wait_until(lambda: not _alive(daemon_pid), 30, what="the daemon to exit")
+    log = (root / "crash" / "isr-teleop-daemon.log").read_text(errors="replace")
+    # The daemon's last word on this run's episodes: the one in progress at the quit was saved
+    # (or, on a starved machine, aborted by a device gone stale, as above).
+    final = {e.number: e for e in client.snapshot.episodes}
+    last = final[max(final)]
+    assert last.state == "saved" or last.state == "aborted", (last, log[-3000:])
+    saved = sum(e.state == "saved" for e in final.values())
     raw, isr = load_lerobot(root / "crash" / "raw"), load_lerobot(root / "crash" / "isr")
-    assert raw.meta.total_episodes >= 2 and isr.meta.total_episodes == raw.meta.total_episodes
+    assert raw.meta.total_episodes == saved >= 1, (saved, log[-3000:])
+    assert isr.meta.total_episodes == raw.meta.total_episodes
 
 
 def _alive(pid: int) -> bool:
