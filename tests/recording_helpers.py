@@ -59,8 +59,11 @@ def wait_until(predicate, timeout: float = 30.0, interval: float = 0.02, what: s
 
 def record_frames(session, frames: int, timeout: float = 30.0) -> None:
     """Lets the running session record at least ``frames`` frames of the current episode."""
-    wait_until(lambda: session._episode is not None and session._episode.frames >= frames, timeout,
-               what=f"{frames} recorded frames")
+    try:
+        wait_until(lambda: session._episode is not None and session._episode.frames >= frames, timeout,
+                   what=f"{frames} recorded frames")
+    except AssertionError as exc:  # say where the session stands and what it said
+        raise AssertionError(f"{exc}; state {session.state.value}, last messages: {list(session.messages)[-6:]}") from None
 
 
 def data_frame(dataset_dir: Path):

@@ -4,6 +4,7 @@ working directory, and the wheel holds every package of the source tree."""
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import tomllib
@@ -21,9 +22,14 @@ def test_the_package_list_names_every_package_of_the_tree():
 
 
 def test_a_non_editable_install_finds_its_config_and_robot_model_from_anywhere(tmp_path):
+    # Built from a copy of the tree: setuptools' build/ directory in the tree would keep files of
+    # modules since removed and put them in the wheel, and two builds at once would share it.
+    source = tmp_path / "source"
+    shutil.copytree(REPO, source, ignore=shutil.ignore_patterns(
+        ".git", ".venv", "build", "*.egg-info", "__pycache__", ".*_cache", ".hypothesis"))
     wheels = tmp_path / "wheels"
     build = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-                            "-w", str(wheels), str(REPO)], capture_output=True, text=True, timeout=300)
+                            "-w", str(wheels), str(source)], capture_output=True, text=True, timeout=300)
     assert build.returncode == 0, build.stderr[-3000:]
     (wheel,) = wheels.glob("isr_teleop-*.whl")
     names = zipfile.ZipFile(wheel).namelist()

@@ -108,7 +108,7 @@ def test_sim_rig_process_serves_the_real_drivers_takes_faults_and_stops_on_sigte
         leader = AliciaD(AliciaDConfig(port=publication.leader_port))
         follower = Piper(PiperConfig(interface=publication.can_interface, channel=publication.can_channel))
         endpoint = publication.camera("wrist")
-        camera = Camera(CameraConfig(name="wrist", backend="sim"),
+        camera = Camera(CameraConfig(name="wrist", backend="sim", width=endpoint.width, height=endpoint.height),
                         source=SharedMemoryFrameSource(endpoint.shared_memory, endpoint.width, endpoint.height))
         for device in (leader, follower, camera):
             device.connect()
