@@ -187,6 +187,20 @@ def test_engage_ramps_smoothly_to_the_leader(session, rig):
     assert first_steps.max() < 0.2 * STEP.min()
 
 
+def test_a_start_refused_for_stale_feedback_is_not_kept_for_a_later_engage(session, rig):
+    clock = Clock(rig)
+    clock.tick(session, 1, leader_pose=POSE)
+    rig.follower.stale = True
+    session.command("start")  # from idle: engage first, refused while the feedback is stale
+    clock.tick(session, 2, leader_pose=POSE)
+    assert session.state == SessionState.IDLE
+    assert any("cannot engage" in m for m in session.messages)
+    rig.follower.stale = False
+    session.command("engage")  # a plain engage later engages, and records nothing
+    clock.tick(session, int(CONFIG.safety.engage_ramp_s / PERIOD) + 30, leader_pose=POSE)
+    assert session.state == SessionState.TELEOP and session.recorder.begun == 0
+
+
 def test_step_limit_when_the_leader_jumps(session, rig):
     clock = Clock(rig)
     clock.tick(session, 1, leader_pose=REST)

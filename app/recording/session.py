@@ -455,9 +455,10 @@ class Session:
                 if self.state in (SessionState.TELEOP, SessionState.SAVING):
                     self._begin_episode(now)
                 elif self.state in (SessionState.IDLE, SessionState.ENGAGING):
-                    self._record_after_engage = True
                     if self.state == SessionState.IDLE:
                         self._engage(now, follower)
+                    # A refused engage (it said why) leaves no start pending for a later engage.
+                    self._record_after_engage = self.state == SessionState.ENGAGING
                 elif self.state == SessionState.RECORDING:
                     self._say("already recording")
             elif name == "save":
