@@ -585,19 +585,24 @@ class DaemonUnderTest:
         self.daemon = DaemonProcess(daemon_command(config_path=config_path, root=workdir / "data", name="bench",
                                                    socket_path=self.socket_path),
                                     socket_path=self.socket_path, log_path=workdir / "daemon.log").start()
-        if not self.daemon.wait_for_socket(120):
-            raise RuntimeError(f"the daemon did not start: {self.daemon.failure_reason()}")
-        self.client = DaemonClient(self.socket_path, rate_hz=2.0).start()
-        _wait(lambda: self.client.snapshot is not None and self.client.snapshot.state == "teleop", 120,
-              "the daemon to engage")
+        self.client = None
         self.tui = None
-        if frontend == "tui":
-            from recording_helpers import TerminalProcess
+        try:
+            if not self.daemon.wait_for_socket(120):
+                raise RuntimeError(f"the daemon did not start: {self.daemon.failure_reason()}")
+            self.client = DaemonClient(self.socket_path, rate_hz=2.0).start()
+            _wait(lambda: self.client.snapshot is not None and self.client.snapshot.state == "teleop", 120,
+                  "the daemon to engage")
+            if frontend == "tui":
+                from recording_helpers import TerminalProcess
 
-            self.tui = TerminalProcess([sys.executable, "-m", "app", "tui", "--attach", "--socket",
-                                        str(self.socket_path)], cwd=REPO)
-            _wait(lambda: self.client.request("hello")["clients"] >= 2, 60, "the TUI to attach")
-            time.sleep(2.0)  # its first full draw
+                self.tui = TerminalProcess([sys.executable, "-m", "app", "tui", "--attach", "--socket",
+                                            str(self.socket_path)], cwd=REPO)
+                _wait(lambda: self.client.request("hello")["clients"] >= 2, 60, "the TUI to attach")
+                time.sleep(2.0)  # its first full draw
+        except BaseException:
+            self.close()  # a daemon that never got going is stopped, not left running after the run
+            raise
         _log(f"daemon pid {self.daemon.pid} engaged; front end: {frontend}; simulators: "
              f"{PLACEMENT_TITLES[placement]}; scheduling: {self.client.request('hello')['scheduling']['summary']}")
 
@@ -671,12 +676,13 @@ class DaemonUnderTest:
             if self.daemon.poll() is None:
                 try:
                     self.client.request("shutdown", mode="discard", timeout=10)
-                except Exception:  # noqa: BLE001 - the signal below stops it anyway
+                except Exception:  # noqa: BLE001 - no client yet, or none answering: the signal below stops it
                     pass
-                if self.daemon.wait(300) is None:
+                if self.daemon.wait(300 if self.client is not None else 5) is None:
                     self.daemon.terminate()
         finally:
-            self.client.close()
+            if self.client is not None:
+                self.client.close()
             if self.tui is not None:
                 self.tui.kill_with_its_terminal()
             import shutil

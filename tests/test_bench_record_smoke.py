@@ -17,21 +17,27 @@ def test_bench_record_runs_every_write_path_front_end_and_placement(tmp_path):
     # this short; the figures of a parallel run are not comparable, only its completeness is checked.
     # Three runs cover both write paths, both front ends and both places the simulators run in.
     runs = "isr-teleop:headless@in-process,isr-teleop:tui@own,lerobot@own"
-    proc = subprocess.run(
+    proc = subprocess.Popen(
         [sys.executable, str(REPO / "benchmarks" / "bench_record.py"), "--durations", "3", "--warmup-s", "0",
          "--estop-trials", "2", "--runs", runs, "--retries", "6", "--parallel", "--workdir", str(tmp_path / "work"),
          "--json", str(out)],
-        cwd=REPO, capture_output=True, text=True, timeout=240,
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
-    assert proc.returncode == 0, proc.stdout + proc.stderr[-4000:]
+    try:
+        stdout, stderr = proc.communicate(timeout=240)
+    except subprocess.TimeoutExpired:
+        proc.terminate()  # SIGTERM: the benchmark stops its workers and their daemons (a SIGKILL would orphan them)
+        stdout, stderr = proc.communicate(timeout=120)
+        raise AssertionError("the benchmark did not finish in 240 s: " + stdout + stderr[-4000:]) from None
+    assert proc.returncode == 0, stdout + stderr[-4000:]
     assert ("| metric | target | isr-teleop headless · sims in-process 3 s | isr-teleop + TUI · sim-rig process 3 s "
-            "| LeRobot default · sim-rig process 3 s |" in proc.stdout)
-    assert "Command: `" in proc.stdout and "nproc" in proc.stdout and "Load average" in proc.stdout
-    assert "RSS flat in episode length" in proc.stdout
-    assert "| leader sample age at the tick p99 / max (ms) |" in proc.stdout
-    assert "| isr-teleop + TUI · sim-rig process | 2 |" in proc.stdout  # the e-stop latency table
-    assert "| standardized copy's video (meta/isr.json) | remux at gop 1 | remux (raw gop 1) |" in proc.stdout
-    assert "| raw video, both cameras (MB per minute) |" in proc.stdout
+            "| LeRobot default · sim-rig process 3 s |" in stdout)
+    assert "Command: `" in stdout and "nproc" in stdout and "Load average" in stdout
+    assert "RSS flat in episode length" in stdout
+    assert "| leader sample age at the tick p99 / max (ms) |" in stdout
+    assert "| isr-teleop + TUI · sim-rig process | 2 |" in stdout  # the e-stop latency table
+    assert "| standardized copy's video (meta/isr.json) | remux at gop 1 | remux (raw gop 1) |" in stdout
+    assert "| raw video, both cameras (MB per minute) |" in stdout
 
     report = json.loads(out.read_text())
     assert report["machine"]["nproc"] >= 1 and len(report["loadavg_start"]) == 3
