@@ -49,8 +49,8 @@ SNAPSHOT_SKIP_PENDING_BYTES = 64 * 1024
 STALL_TIMEOUT_S = 5.0
 REQUESTS_PER_S = 200.0
 REQUEST_BURST = 100
-IDLE_WAKE_S = 0.05
-MAX_SOCKET_PATH_BYTES = 107  # sun_path holds 108 bytes with the terminating NUL  # how often the I/O thread looks for new events when no snapshot is due
+IDLE_WAKE_S = 0.05  # how often the I/O thread looks for new events when no snapshot is due
+MAX_SOCKET_PATH_BYTES = 107  # sun_path holds 108 bytes with the terminating NUL
 
 
 class ControlError(RuntimeError):
