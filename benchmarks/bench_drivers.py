@@ -568,7 +568,6 @@ class Run:
                 self.window_open.set()  # releases threads still waiting for a window that never came
 
     def _results(self, start: dict, end: dict) -> dict:
-        args = self.args
         t0, t1 = self.t0, self.t1
         wall = t1 - t0
         out: dict = {"name": self.name, "placement": self.placement, "seconds": wall, "errors": list(self.tick.errors)}
