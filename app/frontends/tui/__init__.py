@@ -1,1 +1,1 @@
-"""The operator's terminal UI (`isr-teleop tui`), built with Textual on the recording session."""
+"""The operator's terminal UI (`isr-teleop tui`), built with Textual: a client of the recording daemon."""
