@@ -78,6 +78,27 @@ def test_resume_through_the_append_only_metadata(tmp_path):
     assert meta.total_episodes == 2 and len(meta.episodes) >= 1
 
 
+def test_remembered_task_indices_are_lerobots_and_a_new_task_gets_its_own(tmp_path):
+    """The writer's metadata remembers task indices (lerobot looks one up per saved frame); what it
+    returns is lerobot's own answer, for tasks known before and added since."""
+    root = tmp_path / "ds"
+    writer = EpisodeDatasetWriter(root, fps=30, features=build_features(("front",), height=32, width=32),
+                                  preset="ultrafast")
+    for task in ("pick", "place", "pick"):
+        writer.open()
+        for _ in range(3):
+            writer.add_frame({"observation.images.front": np.zeros((32, 32, 3), np.uint8), "task": task,
+                              "observation.state": np.zeros(7, np.float32), "action": np.zeros(7, np.float32),
+                              "observation.ee_pos": np.zeros(3, np.float32), "capture_time_ns": np.zeros(3, np.int64)})
+        writer.save()
+    writer.close()
+    from lerobot.datasets import LeRobotDataset
+
+    ds = LeRobotDataset("local/tasks", root=root)
+    assert [int(ds[i]["task_index"]) for i in range(0, 9, 3)] == [0, 1, 0]
+    assert [ds[i]["task"] for i in range(0, 9, 3)] == ["pick", "place", "pick"]
+
+
 def test_a_missing_name_is_a_hard_error_naming_it():
     class Renamed:  # what an upgrade that renamed the encoder's queues would leave
         _threads: dict = {}

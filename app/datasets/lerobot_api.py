@@ -47,6 +47,7 @@ CONTRACT: dict[str, dict[str, tuple[str, ...] | None]] = {
         "LeRobotDatasetMetadata": ("repo_id", "root"),
         "LeRobotDatasetMetadata.create": ("repo_id", "fps", "features", "robot_type", "root", "use_videos"),
         "LeRobotDatasetMetadata._load_metadata": (),
+        "LeRobotDatasetMetadata.get_task_index": ("task",),
     },
     "lerobot.datasets.io_utils": {
         "load_info": ("local_dir",),
@@ -428,7 +429,30 @@ def open_writer(meta, *, encoder_config, encoder_threads: int | None, queue_maxs
     # The writer must hand frames to the encoder given here: what back-pressure and the drop check watch.
     if attribute(writer, "_streaming_encoder") is not encoder:
         raise LerobotContractError("lerobot's DatasetWriter does not use the streaming encoder it was given")
+    remember_task_indices(meta)
     return WriterSession(meta, writer, encoder)
+
+
+def remember_task_indices(meta) -> None:
+    """lerobot 0.6.1's save_episode looks up the task index of every frame (`meta.get_task_index`, a
+    pandas `.loc` each: 0.6 s of a 9 000-frame save). A task's index never changes once assigned (the
+    tasks table only grows), so this metadata object remembers the ones found; a task not there yet is
+    looked up again. On this object only, not on lerobot's class."""
+    lookup = attribute(meta, "get_task_index")
+    if getattr(lookup, "remembers_task_indices", False):
+        return
+    found: dict[str, int] = {}
+
+    def get_task_index(task: str) -> int | None:
+        index = found.get(task)
+        if index is None:
+            index = lookup(task)
+            if index is not None:
+                found[task] = index
+        return index
+
+    get_task_index.remembers_task_indices = True
+    meta.get_task_index = get_task_index
 
 
 # ── editing rules ───────────────────────────────────────────────────────────────────────
