@@ -11,6 +11,7 @@ A tick, with absolute deadlines (``next += period``):
 
 from __future__ import annotations
 
+import gc
 import logging
 import queue
 import sys
@@ -193,6 +194,14 @@ class Session:
         # The tick, the CAN listener and the serial poll are short; a shorter GIL switch interval
         # (default 5 ms) lets them run on time while the writer thread encodes.
         sys.setswitchinterval(self.config.timing.switch_interval_s)
+        # Everything the process holds by now (lerobot, torch, pandas: ~400 000 objects) lives as long
+        # as the process. Left to the cycle collector, a full collection walks all of it holding the
+        # GIL — 60-200 ms, triggered every few minutes by any thread, during which the tick cannot
+        # run: the rare 45-100 ms late ticks of 2- and 5-minute episodes. Frozen (after one collection,
+        # so no garbage is frozen with it), it is never walked again; numpy arrays, the bulk of an
+        # episode's buffers, are not tracked by the collector at all.
+        gc.collect()
+        gc.freeze()
         self._stop.clear()
         self._thread = threading.Thread(target=self._loop, name="control-tick", daemon=True)
         self._thread.start()
