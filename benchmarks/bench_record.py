@@ -135,6 +135,11 @@ def short_runtime_dir() -> Path:
     """A sim-rig runtime directory short enough for its Unix sockets (the work directory may be deep)."""
     return Path(tempfile.mkdtemp(prefix="isr-bench-sim-"))
 TARGET_MAX_MS = 25.0
+# The machine-stall probe: a 10 ms sleep waking 20 ms late or more is a stall of the machine; a late
+# tick within 0.3 s of one (the daemon's and the probe's clocks are the same CLOCK_MONOTONIC) is its.
+STALL_PROBE_INTERVAL_S = 0.01
+STALL_PROBE_THRESHOLD_S = 0.02
+STALL_MATCH_S = 0.3
 TARGET_ESTOP_P99_MS = 20.0
 RSS_SAMPLE_S = 0.5
 RSS_REFERENCE_S = 10.0
@@ -446,6 +451,54 @@ def _episode_result(duration: float, timing: dict | None, cameras: dict, cpu_rec
     return result
 
 
+class MachineStallProbe:
+    """Stalls of the whole machine, seen from outside the product: a thread of this benchmark process
+    sleeps `interval` s in a loop and notes every wake-up at least `threshold` s late (this process
+    is an ordinary one, mostly asleep, so on an otherwise working machine it wakes on time). A late
+    tick of the daemon at such a moment is the machine's (the hypervisor, the kernel), not the product's."""
+
+    def __init__(self, interval: float = STALL_PROBE_INTERVAL_S, threshold: float = STALL_PROBE_THRESHOLD_S) -> None:
+        self.interval = interval
+        self.threshold = threshold
+        self.stalls: list[tuple[float, float]] = []  # (time.monotonic() at the late wake-up, how late, s)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="stall-probe", daemon=True)
+
+    def start(self) -> "MachineStallProbe":
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            before = time.monotonic()
+            time.sleep(self.interval)
+            late = time.monotonic() - before - self.interval
+            if late >= self.threshold:
+                self.stalls.append((time.monotonic(), late))
+
+    def attribute(self, started_at: float | None, late_ticks: list) -> dict:
+        """Which of an episode's ticks later than 10 ms ([s from its first tick, ms]) fell within
+        STALL_MATCH_S of a machine stall; the worst of the others."""
+        if started_at is None:
+            return {"during_stall": None, "worst_other_ms": None, "stalls": None}
+        stalls = list(self.stalls)
+        during, others = 0, []
+        for at_s, ms in late_ticks:
+            t = started_at + at_s
+            if any(abs(t - when) <= STALL_MATCH_S + lateness for when, lateness in stalls):
+                during += 1
+            else:
+                others.append(ms)
+        end = started_at + (max((a for a, _ in late_ticks), default=0.0))
+        return {"during_stall": during, "worst_other_ms": max(others) if others else None,
+                "stalls": [[round(when - started_at, 2), round(lateness * 1e3, 1)] for when, lateness in stalls
+                           if started_at - 1.0 <= when <= end + 1.0]}
+
+
 class EpisodeAborted(RuntimeError):
     """The session aborted the episode (a device went stale, the writer fell behind)."""
 
@@ -699,6 +752,7 @@ def run_isr_teleop(args, workdir: Path, results: list[dict]) -> None:
                           press_buttons=False, gop=args.gop, placement=args.placement)
     sampler = RssSampler(pid=rig.daemon.pid)
     sampler.start()
+    probe = MachineStallProbe().start()
     try:
         def record(duration: float) -> dict:
             _wait(lambda: rig.status()["ready"], args.copy_timeout, "the daemon to be ready")
@@ -745,6 +799,8 @@ def run_isr_teleop(args, workdir: Path, results: list[dict]) -> None:
                 duration, timing, {}, _cores(cpu_rec), _cores(cpu_save),
                 rss_summary(sampler, t_start, t_save, t_copy),
                 late_ticks=timing.get("late_ticks"),
+                machine_stalls=probe.attribute(timing.get("started_at"),
+                                               (timing.get("late_ticks") or {}).get("over_10ms_at") or []),
                 save_to_ready_s=timing.get("save_latency_s"),
                 save_to_ready_observed_s=t_ready - t_save,
                 copy_done_s=t_copy - t_save,
@@ -771,11 +827,13 @@ def run_isr_teleop(args, workdir: Path, results: list[dict]) -> None:
             r = results[-1]
             _log(f"isr-teleop {frontend} gop {args.gop}: {duration:g} s done: p99 {r['period_error_ms']['p99_ms']:.2f} "
                  f"ms, max {r['period_error_ms']['max_ms']:.1f} ms, copy ({r['copy_video']}) {r['copy_done_s']:.2f} s, "
-                 f"raw video {r['raw_video_mb_per_min']:.1f} MB/min")
+                 f"raw video {r['raw_video_mb_per_min']:.1f} MB/min; late ticks > 10 ms during machine stalls: "
+                 f"{(r.get('machine_stalls') or {}).get('during_stall')} of {(r.get('late_ticks') or {}).get('over_10ms')}")
         if args.estop_trials:
             _log(f"isr-teleop {frontend}: {args.estop_trials} e-stops")
             results.append({"estop_latency_ms": rig.estop_latency(args.estop_trials), "duration_s": "estop"})
     finally:
+        probe.stop()
         sampler.stop()
         rig.close()
 
@@ -1080,6 +1138,19 @@ def table(durations: list[float], runs: dict[str, dict]) -> str:
                 f">10 ms: {lt.get('over_10ms', lt.get('ticks_over_10ms'))}")
 
     row("p99 without the first second (ms); worst tick at; late ticks", "", late)
+
+    def stalled(m, e):
+        ms = e.get("machine_stalls")
+        if not ms or ms.get("during_stall") is None:
+            return "—"
+        late_count = (e.get("late_ticks") or {}).get("over_10ms", 0)
+        other = ms["worst_other_ms"]
+        worst_other = "none" if other is None else f"{_fmt(other, 1)} ms" + _mark(other < TARGET_MAX_MS)
+        return (f"{ms['during_stall']} of {late_count}; machine stalls {len(ms['stalls'])}; "
+                f"worst of the others: {worst_other}")
+
+    row("ticks > 10 ms late during a machine-wide stall; worst of the other late ticks",
+        f"others < {TARGET_MAX_MS:g}", stalled)
     def follower_age(m, e):
         age = (e.get("timing") or {}).get("follower_age") or {}
         return f"{_fmt(age.get('p99_ms'), 1)} / {_fmt(age.get('max_ms'), 1)}"

@@ -38,6 +38,7 @@ def test_bench_record_runs_every_write_path_front_end_and_placement(tmp_path):
     assert "| isr-teleop + TUI · sim-rig process | 2 |" in stdout  # the e-stop latency table
     assert "| standardized copy's video (meta/isr.json) | remux at gop 1 | remux (raw gop 1) |" in stdout
     assert "| raw video, both cameras (MB per minute) |" in stdout
+    assert "| ticks > 10 ms late during a machine-wide stall; worst of the other late ticks |" in stdout
 
     report = json.loads(out.read_text())
     assert report["machine"]["nproc"] >= 1 and len(report["loadavg_start"]) == 3
@@ -58,6 +59,7 @@ def test_bench_record_runs_every_write_path_front_end_and_placement(tmp_path):
         assert 2 <= episode["isr_kept"] <= episode["isr_total"]
         assert episode["process_cpu"]["processes"]["daemon"] > 0
         assert episode["gop"] == 1 and episode["copy_video"] == "remux"  # sim.toml: all-intra raw video
+        assert episode["machine_stalls"]["during_stall"] is not None  # the daemon's clock was matched
         assert episode["raw_video_mb_per_min"] > 0 and episode["encoder_cores"] > 0
         assert len(estops["estop_latency_ms"]) == 2 and all(v > 0 for v in estops["estop_latency_ms"])
     processes = runs["isr-teleop:tui@own"]["episodes"][0]["process_cpu"]["processes"]
@@ -85,3 +87,15 @@ def test_gops_and_placements_give_one_run_each():
                                            runtime_dir=Path("/tmp/x"))
     assert "\ngop = 2\n" in config and "\nin_recording_process = true\n" in config
     assert '\nruntime_dir = "/tmp/x"\n' in config
+
+
+def test_late_ticks_at_a_machine_stall_are_told_apart_from_the_others():
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    from bench_record import MachineStallProbe
+
+    probe = MachineStallProbe()  # not started: its record of stalls is set by hand
+    probe.stalls = [(105.0, 0.06), (230.0, 0.05)]
+    attributed = probe.attribute(100.0, [[5.1, 58.0], [60.0, 12.0], [131.0, 30.0]])
+    assert attributed["during_stall"] == 1 and attributed["worst_other_ms"] == 30.0  # 131 s is 1 s after one
+    assert attributed["stalls"] == [[5.0, 60.0], [130.0, 50.0]]
+    assert probe.attribute(None, [[1.0, 20.0]])["during_stall"] is None

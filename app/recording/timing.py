@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+MAX_LATE_TICKS_LISTED = 32
+
 
 def _percentiles_ms(values: list[float]) -> dict[str, float]:
     if not values:
@@ -80,16 +82,23 @@ class EpisodeTiming:
         """Where the worst tick fell and how many were late; the p99 without the first ``skip_s``
         (a cost at an episode's start shows there, a steady one everywhere)."""
         if not self.period_errors_s:
-            return {"worst_ms": 0.0, "worst_at_s": 0.0, "p99_after_first_s_ms": 0.0, "over_2ms": 0, "over_10ms": 0}
+            return {"worst_ms": 0.0, "worst_at_s": 0.0, "p99_after_first_s_ms": 0.0, "over_2ms": 0, "over_10ms": 0,
+                    "over_10ms_at": []}
         errors = np.abs(np.asarray(self.period_errors_s)) * 1e3
         worst = int(np.argmax(errors))
         rest = errors[int(skip_s / self.period_s):]
+        late = np.flatnonzero(errors > 10.0)
         return {"worst_ms": float(errors[worst]), "worst_at_s": round(worst * self.period_s, 3),
                 "p99_after_first_s_ms": float(np.percentile(rest, 99)) if rest.size else 0.0,
-                "over_2ms": int((errors > 2.0).sum()), "over_10ms": int((errors > 10.0).sum())}
+                "over_2ms": int((errors > 2.0).sum()), "over_10ms": int(late.size),
+                # When (s from the first tick) and how late (ms) the worst of them were, to set them
+                # beside what else happened on the machine then.
+                "over_10ms_at": [[round(float(i) * self.period_s, 3), round(float(errors[i]), 2)]
+                                 for i in sorted(late[np.argsort(errors[late])[::-1][:MAX_LATE_TICKS_LISTED]])]}
 
     def summary(self) -> dict:
         return {
+            "started_at": self.started_at,  # the first tick's clock reading (time.monotonic in the daemon)
             "ticks": self.ticks,
             "overruns": self.overruns,
             "achieved_hz": round(self.achieved_hz, 3),
