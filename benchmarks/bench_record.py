@@ -939,12 +939,12 @@ class LeRobotLoop:
 
 
 def run_lerobot(args, workdir: Path, results: list[dict]) -> None:
+    from dataclasses import replace
+
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from recording_helpers import sim_config
 
     from app.datasets.features import ROBOT_TYPE
-
-    from dataclasses import replace
 
     config = sim_config(workdir / "lerobot-rig", operator_idle_s=args.operator_idle_s, camera_size=(640, 480))
     config = replace(config, operator=replace(config.operator, press_buttons=False),
