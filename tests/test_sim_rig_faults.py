@@ -64,6 +64,9 @@ def test_killing_the_sim_rig_mid_episode_aborts_it_keeps_the_saved_ones_and_reco
             camera.connect()
         wait_until(lambda: all(_health(session, config)[f"camera {c}"] == "streaming" for c in ("front", "wrist")),
                    30, what="cameras streaming again")
+        # What engaging needs (a start engages first): fresh feedback from a follower whose motors are on.
+        wait_until(lambda: (lambda st: not st.stale and st.all_enabled)(session.rig.follower.state()), 30,
+                   what="fresh feedback from the enabled follower")
         session.command("start")  # the first start after an abort records at once (no button press to ack)
         record_frames(session, 20)
         session.command("save")
