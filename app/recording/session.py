@@ -196,10 +196,9 @@ class Session:
         sys.setswitchinterval(self.config.timing.switch_interval_s)
         # Everything the process holds by now (lerobot, torch, pandas: ~400 000 objects) lives as long
         # as the process. Left to the cycle collector, a full collection walks all of it holding the
-        # GIL — 60-200 ms, triggered every few minutes by any thread, during which the tick cannot
-        # run: the rare 45-100 ms late ticks of 2- and 5-minute episodes. Frozen (after one collection,
-        # so no garbage is frozen with it), it is never walked again; numpy arrays, the bulk of an
-        # episode's buffers, are not tracked by the collector at all.
+        # GIL (60-200 ms measured on 2 cores), whichever thread triggers it, and the tick cannot run
+        # meanwhile. Frozen (after one collection, so no garbage is frozen with it), it is never walked
+        # again; numpy arrays, the bulk of an episode's buffers, are not tracked by the collector at all.
         gc.collect()
         gc.freeze()
         self._stop.clear()
