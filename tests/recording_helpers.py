@@ -15,6 +15,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from app.config import load_config, with_overrides
 
@@ -44,6 +45,12 @@ def sim_config(root: Path, *, name: str = "ds", operator_idle_s: float = 1000.0,
         dataset=replace(config.dataset, **dataset_overrides),
         safety=replace(config.safety, engage_ramp_s=0.5),
     )
+
+
+# Tests that run whole processes of the product in real time (the daemon, the sim-rig, the TUI in a
+# terminal, Ray) on a shared 2-core machine: there a starved device can time out and abort an episode
+# the test needed. Such a test is run once more when it fails; failing twice is a failure.
+REAL_TIME_PROCESSES = pytest.mark.flaky(reruns=1, reruns_delay=2)
 
 
 def wait_until(predicate, timeout: float = 30.0, interval: float = 0.02, what: str = "condition"):

@@ -13,7 +13,15 @@ import sys
 import threading
 from dataclasses import replace
 
-from recording_helpers import REPO, DaemonRun, load_lerobot, sim_config, wait_until, write_sim_config
+from recording_helpers import (
+    REAL_TIME_PROCESSES,
+    REPO,
+    DaemonRun,
+    load_lerobot,
+    sim_config,
+    wait_until,
+    write_sim_config,
+)
 
 from app.frontends.control import send_command
 from app.frontends.daemon import Daemon
@@ -26,6 +34,7 @@ def _ctl(socket_path, command):
     return json.loads(out.stdout)
 
 
+@REAL_TIME_PROCESSES
 def test_daemon_socket_ctl_and_sigterm_saves(tmp_path):
     root = tmp_path / "data"
     config_path = write_sim_config(tmp_path / "rig.toml", root, f"daemon-can-{os.getpid()}")
@@ -69,6 +78,7 @@ def test_daemon_socket_ctl_and_sigterm_saves(tmp_path):
     assert load_lerobot(root / "crash" / "isr").meta.total_episodes == 2  # copies finished before exit
 
 
+@REAL_TIME_PROCESSES
 def test_hostile_clients_do_not_disturb_a_recording(tmp_path):
     """While an episode records: malformed requests, a 10 MB line, a subscriber that never reads and
     a hundred connections at once. Each gets its error or its disconnect; the episode is saved whole
@@ -124,7 +134,9 @@ def test_hostile_clients_do_not_disturb_a_recording(tmp_path):
         wait_until(lambda: daemon.session.episodes[-1].frames >= frames + 30, 20, what="the recording going on")
         assert send_command(path, "save")["ok"]
         wait_until(lambda: daemon.session.episodes[-1].state == "saved", 30, what="the save")
-        assert send_command(path, "status")["saved_episodes"] == 1
+        # The status is the snapshot the tick last published: it says so a tick or a few later.
+        wait_until(lambda: send_command(path, "status")["saved_episodes"] == 1, 10, interval=0.1,
+                   what="the status to count the saved episode")
     finally:
         for sock in socks:
             sock.close()

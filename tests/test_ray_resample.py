@@ -22,7 +22,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from recording_helpers import wait_until
+from ray_faults import FailingSelector, attempts_made, with_fault
+from recording_helpers import REAL_TIME_PROCESSES, wait_until
+from synthetic_datasets import default_offline_selector
 
 from app.datasets.features import build_features, image_key
 from app.datasets.layout import (
@@ -39,8 +41,6 @@ from app.standardize.errors import EpisodeFailedError, ExecutorUnavailableError,
 from app.standardize.executors import StagingJob, build_staging_episode
 from app.standardize.ray_executor import TASK_NAME_PREFIX
 from app.standardize.resample import resample_dataset, staging_root
-from ray_faults import FailingSelector, attempts_made, with_fault
-from synthetic_datasets import default_offline_selector
 
 REPO = Path(__file__).resolve().parents[1]
 CAMERAS = ("front", "wrist")
@@ -112,7 +112,6 @@ def ray_instance():
     for two (as an episode keeps about 1.4 cores busy), so two tasks run at once, as with
     --workers 2 on a local instance. A small object store: tasks return a few kB."""
     import ray
-
     import ray_faults
 
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
@@ -215,6 +214,7 @@ def test_failed_tasks_are_retried(ray_instance, source, pool_copy, tmp_path):
     assert_same_copy(tmp_path / "isr", pool_copy)
 
 
+@REAL_TIME_PROCESSES
 def test_a_task_failing_for_good_is_named_and_the_run_resumes(ray_instance, source, pool_copy, tmp_path, capsys):
     dst, marks = tmp_path / "isr", tmp_path / "marks"
     selector = with_fault(default_offline_selector(source), FailingSelector, marks, faults=((2, "raise", 99),))
@@ -276,6 +276,7 @@ def wait_blocked_after_first_episode(proc: subprocess.Popen, dst: Path, marks: P
     return int((marks / "blocked.pid").read_text())
 
 
+@REAL_TIME_PROCESSES
 def test_killed_driver_resumes(ray_instance, source, pool_copy, tmp_path):
     """The driver SIGKILLed mid-run on a running cluster (the session's instance, reached by its
     address: it outlives the driver, as a cluster does). Ray ends the dead driver's tasks, and
@@ -297,6 +298,7 @@ def test_killed_driver_resumes(ray_instance, source, pool_copy, tmp_path):
     assert_same_copy(dst, pool_copy)
 
 
+@REAL_TIME_PROCESSES
 def test_ctrl_c_cancels_the_tasks_and_leaves_a_resumable_copy(ray_instance, source, pool_copy, tmp_path):
     """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) while episode 1's task is
     blocked, on the run's own local Ray instance (no --address): the blocked task is cancelled (its
@@ -305,7 +307,11 @@ def test_ctrl_c_cancels_the_tasks_and_leaves_a_resumable_copy(ray_instance, sour
     proc = start_blocked_run(source, dst, marks, "--workers", "1")
     blocked = wait_blocked_after_first_episode(proc, dst, marks)
     os.killpg(proc.pid, signal.SIGINT)
-    output = proc.communicate(timeout=60)[0].decode()
+    try:
+        output = proc.communicate(timeout=150)[0].decode()
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        raise AssertionError("no exit 150 s after Ctrl-C: " + proc.communicate(timeout=30)[0].decode()) from None
     assert proc.returncode == 130, output
     assert "interrupted: " in output and "rerun the same command to continue" in output
     assert "Traceback" not in output

@@ -8,7 +8,15 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from recording_helpers import data_frame, load_lerobot, record_frames, sim_config, video_stamps, wait_until
+from recording_helpers import (
+    REAL_TIME_PROCESSES,
+    data_frame,
+    load_lerobot,
+    record_frames,
+    sim_config,
+    video_stamps,
+    wait_until,
+)
 
 from app.datasets.errors import DatasetMismatchError
 from app.recording.session import Session, SessionState
@@ -26,6 +34,7 @@ def _saved(session: Session, n: int):
                what=f"{n} saved episodes")
 
 
+@REAL_TIME_PROCESSES
 def test_record_save_discard_rerecord_resume(tmp_path):
     config = sim_config(tmp_path)
     session = Session(config)

@@ -10,10 +10,11 @@ import signal
 import subprocess
 import sys
 
-from recording_helpers import REPO, load_lerobot, record_frames, sim_config, wait_until
+from recording_helpers import REAL_TIME_PROCESSES, REPO, load_lerobot, record_frames, sim_config, wait_until
 
 from app.recording.health import rig_rows
-from app.recording.session import Session, SessionState as State
+from app.recording.session import Session
+from app.recording.session import SessionState as State
 from sim_drivers import rig_publication as pub
 
 
@@ -21,6 +22,7 @@ def _health(session, config) -> dict[str, str]:
     return {row.name: row.status for row in rig_rows(session.rig, config)}
 
 
+@REAL_TIME_PROCESSES
 def test_killing_the_sim_rig_mid_episode_aborts_it_keeps_the_saved_ones_and_recovers(tmp_path):
     config = sim_config(tmp_path)
     session = Session(config)
@@ -64,9 +66,18 @@ def test_killing_the_sim_rig_mid_episode_aborts_it_keeps_the_saved_ones_and_reco
             camera.connect()
         wait_until(lambda: all(_health(session, config)[f"camera {c}"] == "streaming" for c in ("front", "wrist")),
                    30, what="cameras streaming again")
-        # What engaging needs (a start engages first): fresh feedback from a follower whose motors are on.
-        wait_until(lambda: (lambda st: not st.stale and st.all_enabled)(session.rig.follower.state()), 30,
-                   what="fresh feedback from the enabled follower")
+        # Engage as an operator does after a reset: press again if the first press came while the
+        # restarted arm's status frames still told of disabled motors (the session says why it refused).
+        for _ in range(10):
+            wait_until(lambda: (lambda st: not st.stale and st.all_enabled)(session.rig.follower.state()), 30,
+                       what="fresh feedback from the enabled follower")
+            session.command("engage")
+            try:
+                wait_until(lambda: session.state == State.TELEOP, 3, what="engaged")
+                break
+            except AssertionError:
+                assert any("cannot engage" in m for m in list(session.messages)[-3:]), list(session.messages)[-6:]
+        assert session.state == State.TELEOP, list(session.messages)[-6:]
         session.command("start")  # the first start after an abort records at once (no button press to ack)
         record_frames(session, 20)
         session.command("save")

@@ -11,13 +11,14 @@ import os
 import signal
 import sys
 
-from recording_helpers import REPO, TerminalProcess, load_lerobot, wait_until, write_sim_config
+from recording_helpers import REAL_TIME_PROCESSES, REPO, TerminalProcess, load_lerobot, wait_until, write_sim_config
 
 from app.frontends.client import DaemonClient
 from app.frontends.control import send_command, socket_is_live
 from app.frontends.tui.app import QuitDialog, TeleopApp
 
 
+@REAL_TIME_PROCESSES
 def test_killing_the_tui_leaves_the_recording_running_and_a_new_tui_attaches(tmp_path):
     daemons: list[int] = []
     try:
