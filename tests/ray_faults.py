@@ -11,6 +11,7 @@ options describe (same settings, so a later plain run resumes the copy):
 from __future__ import annotations
 
 import os
+import signal
 import sys
 import time
 from dataclasses import dataclass
@@ -76,6 +77,10 @@ def attempts_made(marks: Path, episode: int) -> int:
 def _main(argv: list[str]) -> int:
     kind, episode, marks, separator, *cli_args = argv
     assert kind == "block" and separator == "--", argv
+    # Ctrl-C as in a terminal, whatever the test process left to its children: a child inherits an
+    # ignored SIGINT (and Python then keeps it ignored) and a blocked signal mask.
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     import app.frontends.cli as cli
 
     build = cli._selector_from
