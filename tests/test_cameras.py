@@ -140,10 +140,35 @@ def test_frames_nobody_read_count_as_dropped_with_what_the_source_lost():
     gate.set()  # six frames arrive with no consumer looking
     assert camera.wait_for_frame(after_index=5, timeout=5) is None  # returns when the stream ends
     stats = camera.stats()
-    # Frames 0..4 were replaced before anyone looked; 5 is still the unread latest.
-    assert stats.overwritten_unread == 5
+    # Frames 0..3 left the camera's two-frame history before anyone looked; 4 can still be taken
+    # (latest_by) and 5 is the unread latest.
+    assert stats.overwritten_unread == 4
     assert stats.skipped_by_source == 2
-    assert stats.dropped == 7
+    assert stats.dropped == 6
+    # Taking the newest passes over frame 4 for good.
+    assert camera.latest().index == 5
+    assert camera.stats().overwritten_unread == 5
+    camera.disconnect()
+
+
+def test_latest_by_takes_the_frame_that_had_arrived_by_then_and_leaves_the_newer_one():
+    gate = threading.Event()
+    camera = Camera(CameraConfig(name="cam", backend="sim"), source=ScriptedSource(2, gate=gate))
+    camera.connect()
+    gate.set()
+    assert camera.wait_for_frame(after_index=1, timeout=5) is None  # both frames in, stream ended
+    # A tick that began between the two arrivals gets the first frame; the second stays unread for
+    # the next tick, and nothing counts as lost.
+    assert camera.newest_arrival() is None  # the stream has ended: no phase to follow
+    with camera._cond:  # noqa: SLF001 - arrival times of the two frames
+        between = (camera._previous.t_monotonic + camera._latest.t_monotonic) / 2
+    taken = camera.latest_by(between)
+    assert taken.index == 0
+    assert camera.stats().overwritten_unread == 0
+    assert camera.latest().index == 1
+    assert camera.stats().overwritten_unread == 0
+    # Before any frame had arrived: the oldest one kept (no older exists).
+    assert camera.latest_by(0.0).index == 0
     camera.disconnect()
 
 

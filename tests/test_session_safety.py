@@ -81,6 +81,12 @@ class FakeCamera:
     def latest(self):
         return CameraFrame(image=self.image, t_monotonic=self.t, index=self.index)
 
+    def latest_by(self, t_monotonic):
+        return self.latest()
+
+    def newest_arrival(self):
+        return self.t
+
     def wait_for_frame(self, after_index=-1, timeout=None):
         return None  # a fake camera never delivers between ticks
 
@@ -371,3 +377,33 @@ def test_a_frame_due_within_jitter_is_waited_for_not_repeated(session, rig):
     session.tick(clock.t)
     assert waited and waited[0] <= PERIOD / 3
     assert session._timing.camera_repeats["front"] == 0
+
+
+def test_a_frame_that_arrives_during_the_tick_is_left_for_the_next_one(session, rig):
+    # The tick asks for the frame that had arrived by its own start: one coming in while the tick
+    # works (e.g. its leader read) belongs to the next tick, so neither tick skips or repeats.
+    clock = Clock(rig)
+    clock.tick(session, 1, leader_pose=POSE)
+    session.command("start")
+    clock.tick(session, int(CONFIG.safety.engage_ramp_s / PERIOD) + 60, leader_pose=POSE)
+    assert session.state == SessionState.RECORDING
+    front = rig.cameras["front"]
+    asked = []
+    recorded_before = front.index
+    fresh = CameraFrame(image=front.image, t_monotonic=clock.t + PERIOD - 0.01, index=recorded_before + 1)
+    newer = CameraFrame(image=front.image, t_monotonic=clock.t + PERIOD + 0.001, index=recorded_before + 2)
+
+    def latest_by(t_monotonic):
+        asked.append(t_monotonic)
+        return newer if newer.t_monotonic <= t_monotonic else fresh
+
+    front.latest_by = latest_by
+    clock.t += PERIOD
+    rig.leader.set(POSE, clock.t)
+    rig.follower.t = clock.t
+    rig.cameras["wrist"].index += 1
+    rig.cameras["wrist"].t = clock.t - 0.01
+    session.tick(clock.t)
+    assert asked == [clock.t]
+    assert session._last_frame_index["front"] == recorded_before + 1
+    assert session._timing.camera_skipped["front"] == 0

@@ -25,6 +25,7 @@ import numpy as np
 from app.config import RigConfig
 from app.datasets import lerobot_api
 from app.datasets.features import ROBOT_TYPE, build_features, depth_key, image_key
+from app.recording.camera_phase import CameraPhaseLock
 from app.recording.commands import SESSION_COMMANDS
 from app.recording.health import follower_faults, rig_alerts
 from app.recording.mapping import EngageRamp, SafetyFilter
@@ -32,8 +33,8 @@ from app.recording.recorder import EpisodeOutcome, OutcomeKind, RecorderThread
 from app.recording.rig import Rig
 from app.recording.snapshot import DeviceRow, EpisodeState, EpisodeView, EventKind, EventLog, SessionState, Snapshot
 from app.recording.timing import EpisodeTiming
-from drivers.piper import describe_faults
 from app.standardize.worker import StandardizedCopyWorker
+from drivers.piper import describe_faults
 
 log = logging.getLogger(__name__)
 
@@ -290,10 +291,14 @@ class Session:
         phase = max(captures) + period / 2.0
         return phase + period * max(1, int((now - phase) // period) + 1)
 
+    def _camera_arrivals(self) -> dict[str, float | None]:
+        return {name: camera.newest_arrival() for name, camera in list(self.rig.cameras.items())}
+
     def _loop(self) -> None:
         self.control_thread_id = threading.get_native_id()
         period = self.config.period_s
         next_deadline = self._first_deadline(period)
+        phase_lock = CameraPhaseLock(period)
         last_tick = None
         while not self._stop.is_set():
             now = self.clock()
@@ -308,6 +313,7 @@ class Session:
                 missed = int(error // period)
                 next_deadline += missed * period
                 self._overruns_total += 1
+            this_deadline = next_deadline
             next_deadline += period
             if last_tick is not None:
                 self._recent_periods.append(now - last_tick)
@@ -318,6 +324,7 @@ class Session:
             except Exception as exc:  # noqa: BLE001 - the loop survives and reports
                 log.exception("control tick failed")
                 self._say(f"control tick error: {type(exc).__name__}: {exc}")
+            next_deadline += phase_lock.update(this_deadline, self._camera_arrivals())
 
     def tick(self, now: float, period_error_s: float = 0.0, overran: bool = False) -> None:
         """One control tick. Public so tests can drive the session with a fake clock."""
@@ -387,7 +394,7 @@ class Session:
         times = [self._to_realtime_ns(now), self._to_realtime_ns(follower.t_monotonic)]
         for cam in cfg.cameras:
             camera = self.rig.cameras[cam.name]
-            latest = camera.latest()
+            latest = camera.latest_by(now)
             recorded = self._last_frame_index.get(cam.name)
             if latest is not None and latest.index == recorded:
                 # The camera's clock drifted next to the tick's: its next frame is due within
@@ -406,7 +413,7 @@ class Session:
                     return
                 frame[depth_key(cam.name)] = latest.depth_mm[..., None]
             times.append(self._to_realtime_ns(latest.t_monotonic))
-            self._timing.add_camera(cam.name, max(age, 0.0), latest.index)
+            self._timing.add_camera(cam.name, max(age, 0.0), latest.index, capture_age_s=_capture_age_s(latest, now))
             self._last_frame_index[cam.name] = latest.index
         state = np.empty(7, dtype=np.float32)
         state[:6] = follower.joints_rad
@@ -787,3 +794,11 @@ def _replace_task(config: RigConfig, task: str) -> RigConfig:
     from dataclasses import replace
 
     return replace(config, task=task)
+
+
+def _capture_age_s(frame, now: float) -> float | None:
+    """Age of a frame since its device captured it, where the device's clock is this host's
+    monotonic clock (the simulated rig's cameras); None otherwise."""
+    if frame.timestamp_domain == "system_monotonic" and frame.device_timestamp_ms is not None:
+        return now - frame.device_timestamp_ms / 1e3
+    return None

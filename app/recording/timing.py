@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 MAX_LATE_TICKS_LISTED = 32
+MAX_CAMERA_EVENTS_LISTED = 64
 
 
 def _percentiles_ms(values: list[float]) -> dict[str, float]:
@@ -36,6 +37,9 @@ class EpisodeTiming:
     clamped_ticks: int = 0  # ticks whose command a joint limit cut
     rate_limited_ticks: int = 0  # ticks whose command the per-tick step limit cut
     _last_camera_index: dict[str, int] = field(default_factory=dict)
+    # Each repeat or skip with when it happened and how old the frame was, so a cause (a late
+    # camera, a stalled machine, a tick next to a capture) can be told from the figures.
+    camera_events: list[list] = field(default_factory=list)
     started_at: float | None = None
     ended_at: float | None = None
 
@@ -55,17 +59,27 @@ class EpisodeTiming:
         self.clamped_ticks += int(clamped_joints > 0)
         self.rate_limited_ticks += int(rate_limited_joints > 0)
 
-    def add_camera(self, name: str, age_s: float, frame_index: int) -> None:
+    def add_camera(self, name: str, age_s: float, frame_index: int, *, capture_age_s: float | None = None) -> None:
         self.camera_ages_s.setdefault(name, []).append(age_s)
         last = self._last_camera_index.get(name)
         if last is not None:
             if frame_index == last:
                 self.camera_repeats[name] = self.camera_repeats.get(name, 0) + 1
+                self._note_camera_event(name, "repeated", 1, age_s, capture_age_s)
             elif frame_index > last + 1:
                 self.camera_skipped[name] = self.camera_skipped.get(name, 0) + frame_index - last - 1
+                self._note_camera_event(name, "skipped", frame_index - last - 1, age_s, capture_age_s)
         self.camera_repeats.setdefault(name, 0)
         self.camera_skipped.setdefault(name, 0)
         self._last_camera_index[name] = frame_index
+
+    def _note_camera_event(self, name: str, kind: str, frames: int, age_s: float, capture_age_s: float | None) -> None:
+        if len(self.camera_events) < MAX_CAMERA_EVENTS_LISTED:
+            # [s from the first tick, camera, kind, frames, age of the recorded frame since it arrived
+            # (ms), since its device captured it (ms, None when the device's clock is another)]
+            self.camera_events.append([round(self.ticks * self.period_s, 3), name, kind, frames,
+                                       round(age_s * 1e3, 2),
+                                       None if capture_age_s is None else round(capture_age_s * 1e3, 2)])
 
     @property
     def duration_s(self) -> float:
@@ -109,6 +123,7 @@ class EpisodeTiming:
             "camera_age": {k: _percentiles_ms(v) for k, v in self.camera_ages_s.items()},
             "camera_repeated_frames": dict(self.camera_repeats),
             "camera_skipped_frames": dict(self.camera_skipped),
+            "camera_events": [list(e) for e in self.camera_events],
             "late_ticks": self.late_ticks(),
             "clamped_ticks": self.clamped_ticks,
             "rate_limited_ticks": self.rate_limited_ticks,

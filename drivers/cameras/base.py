@@ -204,6 +204,10 @@ class Camera:
     def _reset_counters(self) -> None:
         self._latest: CameraFrame | None = None
         self._latest_was_read = True
+        # The frame before the newest one, kept so that a consumer can take the frame that had arrived
+        # by a given moment (see `latest_by`) even when a newer one came in since.
+        self._previous: CameraFrame | None = None
+        self._previous_was_read = True
         self._frames = 0
         self._overwritten_unread = 0
         self._capture_times: collections.deque[float] = collections.deque()
@@ -317,8 +321,9 @@ class Camera:
             if depth is not None:
                 depth.flags.writeable = False
             with self._cond:
-                if not self._latest_was_read:
-                    self._overwritten_unread += 1
+                if not self._previous_was_read:
+                    self._overwritten_unread += 1  # it leaves the history unread: no consumer can get it now
+                self._previous, self._previous_was_read = self._latest, self._latest_was_read
                 self._latest = CameraFrame(
                     image=image,
                     t_monotonic=t_capture,
@@ -361,7 +366,35 @@ class Camera:
         frame; its `t_monotonic` tells how old it is."""
         with self._cond:
             self._latest_was_read = True
+            self._pass_previous()
             return self._latest
+
+    def _pass_previous(self) -> None:
+        """The newest frame was handed out: the one before it, if nobody took it, is lost to consumers."""
+        if not self._previous_was_read:
+            self._overwritten_unread += 1
+            self._previous_was_read = True
+
+    def latest_by(self, t_monotonic: float) -> CameraFrame | None:
+        """The newest frame that had arrived by `t_monotonic`: a consumer that reads a moment after its
+        own tick started takes the frame of that tick, not one that came in meanwhile (which is left
+        for the next tick). Falls back to the newest frame when none is that old."""
+        with self._cond:
+            latest, previous = self._latest, self._previous
+            if latest is not None and latest.t_monotonic > t_monotonic and previous is not None:
+                self._previous_was_read = True
+                return previous
+            self._latest_was_read = True
+            self._pass_previous()
+            return latest
+
+    def newest_arrival(self) -> float | None:
+        """When the newest frame arrived (time.monotonic), without counting it as read; None before
+        the first frame or when the stream is not running."""
+        with self._cond:
+            if not self._streaming or self._latest is None:
+                return None
+            return self._latest.t_monotonic
 
     def wait_for_frame(self, after_index: int = -1, timeout: float | None = None) -> CameraFrame | None:
         """Block until a frame with `index > after_index` exists and return the newest one. Returns None
@@ -376,6 +409,7 @@ class Camera:
                     return None
                 self._cond.wait(remaining)
             self._latest_was_read = True
+            self._pass_previous()
             return self._latest
 
     def stats(self) -> CameraStats:
