@@ -53,8 +53,10 @@ class SimRigSpec:
     leader_offset_rad: tuple[float, ...] = (0.0,) * 6
     leader_protocol: str = "g3"
     can_bitrate: int = 1_000_000
-    # Niceness of the simulated devices' threads (hardware answers whatever else the host does).
+    # Scheduling of the simulated devices' threads (hardware answers whatever else the host does):
+    # SCHED_FIFO at this priority where permitted (0: never ask), else this niceness.
     device_nice: int = 0
+    device_realtime_priority: int = 0
     follower_start_rad: tuple[float, ...] | None = None  # the simulated arm's pose at start (None: all zero)
 
     def __post_init__(self) -> None:
@@ -96,6 +98,8 @@ class SimRigSpec:
              f"one of {', '.join(LEADER_PROTOCOLS)}")
         need(self.can_bitrate > 0, "can_bitrate", self.can_bitrate, "> 0 bit/s")
         need(-20 <= self.device_nice <= 19, "device_nice", self.device_nice, "-20..19")
+        need(isinstance(self.device_realtime_priority, int) and 0 <= self.device_realtime_priority <= 99,
+             "device_realtime_priority", self.device_realtime_priority, "an integer in 0..99")
         need(self.follower_start_rad is None or (len(self.follower_start_rad) == 6
                                                  and all(math.isfinite(v) for v in self.follower_start_rad)),
              "follower_start_rad", self.follower_start_rad, "six finite numbers (rad), or absent")

@@ -11,6 +11,7 @@ import os
 import signal
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -58,6 +59,19 @@ def test_spec_round_trips_through_json_and_names_bad_values(tmp_path):
         SimRigSpec(runtime_dir=tmp_path, leader_gain=(1, 0, 1, 1, 1, 1))
     with pytest.raises(SimRigSpecError, match="version 7"):
         SimRigSpec.from_dict({**spec.to_dict(), "version": 7})
+    with pytest.raises(SimRigSpecError, match="device_realtime_priority"):
+        SimRigSpec(runtime_dir=tmp_path, device_realtime_priority=100)
+
+
+def test_simulated_devices_are_scheduled_below_the_recording_process(tmp_path):
+    config = sim_config(tmp_path)
+    spec = spec_for(config)
+    assert config.timing.realtime_priority == 40
+    assert spec.device_realtime_priority == 30 and spec.device_nice == config.timing.nice
+    never = replace(config, timing=replace(config.timing, realtime_priority=0))
+    assert spec_for(never).device_realtime_priority == 0  # a process asking for no SCHED_FIFO gets none
+    low = replace(config, timing=replace(config.timing, realtime_priority=5))
+    assert spec_for(low).device_realtime_priority == 1
     with pytest.raises(SimRigSpecError, match="unexpected keyword argument 'colour'"):
         SimRigSpec.from_dict({**spec.to_dict(), "colour": "red"})
     with pytest.raises(SimRigSpecError, match="not valid JSON"):

@@ -90,11 +90,12 @@ def _cmd_tui(args) -> int:
 
 
 def _device_scheduler(spec):
-    """The product's thread-scheduling policy for the simulated devices' threads: the spec's niceness."""
+    """The product's thread-scheduling policy for the simulated devices' threads, from the spec."""
     from app.recording.scheduling import schedule_threads
 
     def schedule(threads: dict[str, int]) -> str:
-        return schedule_threads(threads, realtime_priority=0, nice=spec.device_nice).summary()
+        return schedule_threads(threads, realtime_priority=spec.device_realtime_priority,
+                                nice=spec.device_nice).summary()
 
     return schedule
 

@@ -28,6 +28,10 @@ _POLL_S = 0.02
 _STOP_TIMEOUT_S = 10.0
 
 
+#: How far below the recording process's SCHED_FIFO priority the simulated devices' threads run.
+SIM_DEVICE_PRIORITY_BELOW = 10
+
+
 def spec_for(config: RigConfig) -> SimRigSpec:
     """What the sim-rig must simulate for this config."""
     op = config.operator
@@ -40,10 +44,15 @@ def spec_for(config: RigConfig) -> SimRigSpec:
         leader_gain=tuple(config.mapping.gain),
         leader_offset_rad=tuple(config.mapping.offset_rad),
         leader_protocol="g3" if config.leader.protocol in ("auto", "g3") else "g2",
-        # As favoured as the recording process's critical threads get when SCHED_FIFO is refused, but
-        # never SCHED_FIFO: the recording process's FIFO tick waits for its GIL, held at times by a
-        # normal thread that FIFO simulators would keep off the CPU.
+        # Simulated hardware answers on time whatever else the host runs (the TUI, the copy worker,
+        # previews): its threads get SCHED_FIFO below the recording process's critical threads, which
+        # preempt them, else the same niceness as those. At nice -5 the renders were delivered up to
+        # 50 ms late beside the TUI and the copy, and the tick recorded repeated frames for it. The
+        # tick's phase lock keeps it half a frame period from the cameras' renders, so a render
+        # holding both cores never meets a tick waiting for a normal thread's GIL.
         device_nice=config.timing.nice,
+        device_realtime_priority=max(1, config.timing.realtime_priority - SIM_DEVICE_PRIORITY_BELOW)
+        if config.timing.realtime_priority > 0 else 0,
     )
 
 
