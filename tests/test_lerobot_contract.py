@@ -171,3 +171,79 @@ def test_lerobots_writer_takes_encoded_videos_through_the_encoder_protocol(tmp_p
     assert placed.is_file() and not [p for p in (tmp_path / "ds").iterdir() if p.name.startswith("tmp")]
     ds_info = lerobot_api.lerobot_name("lerobot.datasets.io_utils", "load_info")(tmp_path / "ds")
     assert ds_info["features"]["observation.images.front"]["info"]["video.g"] == 1
+
+
+def _episode_columns(features: dict, frames: int, first_index: int = 0) -> dict:
+    """An episode's columns as lerobot's save_episode hands them to its episode-data step."""
+    rng = np.random.default_rng(7)
+    columns = {}
+    for key, ft in features.items():
+        if ft["dtype"] == "video":
+            continue
+        shape = tuple(ft["shape"])
+        if ft["dtype"] == "float32":
+            columns[key] = rng.standard_normal((frames, *shape)).astype(np.float32)
+        elif ft["dtype"] == "int64":
+            columns[key] = rng.integers(0, 2**40, (frames, *shape), dtype=np.int64)
+    for key in ("timestamp",):
+        columns[key] = (np.arange(frames) / 30).astype(np.float32)
+    for key, value in (("frame_index", np.arange(frames)), ("index", np.arange(first_index, first_index + frames)),
+                       ("episode_index", np.zeros(frames, np.int64)), ("task_index", np.zeros(frames, np.int64))):
+        columns[key] = value.astype(np.int64)
+    for key, column in list(columns.items()):
+        if column.ndim == 2 and column.shape[1] == 1:
+            columns[key] = column.reshape(frames)
+    return columns
+
+
+def test_episode_columns_handed_as_arrow_make_the_table_lerobots_own_path_makes():
+    import datasets
+
+    features = build_features(("front", "wrist"), height=32, width=32)
+    meta_features = {k: {**v, "shape": tuple(v["shape"])} for k, v in features.items()}
+    meta_features.update({"timestamp": {"dtype": "float32", "shape": (1,), "names": None},
+                          "frame_index": {"dtype": "int64", "shape": (1,), "names": None},
+                          "episode_index": {"dtype": "int64", "shape": (1,), "names": None},
+                          "index": {"dtype": "int64", "shape": (1,), "names": None},
+                          "task_index": {"dtype": "int64", "shape": (1,), "names": None}})
+    hf_features = lerobot_api.lerobot_name("lerobot.datasets.feature_utils",
+                                           "get_hf_features_from_features")(meta_features)
+    columns = _episode_columns(meta_features, 257)
+    slow = datasets.Dataset.from_dict({k: columns[k] for k in hf_features}, features=hf_features, split="train")
+    arrow = {k: lerobot_api.arrow_column(columns[k], hf_features[k]) for k in hf_features}
+    assert all(v is not None for v in arrow.values()), [k for k, v in arrow.items() if v is None]
+    fast = datasets.Dataset.from_dict(arrow, features=hf_features, split="train")
+    assert fast.features == slow.features
+    assert fast.data.table.schema.equals(slow.data.table.schema, check_metadata=True)
+    assert fast.data.table.equals(slow.data.table)
+    # What the product leaves to lerobot: text, and shapes it does not write.
+    assert lerobot_api.arrow_column(["a", "b"], datasets.Value("string")) is None
+    assert lerobot_api.arrow_column(np.zeros((3, 2, 2), np.float32), hf_features["observation.state"]) is None
+
+
+def test_a_writer_handing_arrow_columns_saves_episodes_lerobot_reads_back(tmp_path):
+    features = build_features(("front",), height=32, width=32)
+    meta = lerobot_api.create_metadata(repo_id="local/contract", fps=30, robot_type="piper", root=tmp_path / "ds",
+                                       features={k: {**v, "shape": tuple(v["shape"])} for k, v in features.items()})
+    encoder = lerobot_api.rgb_encoder_config(vcodec="h264", crf=30, preset="ultrafast", gop=1)
+    session = lerobot_api.open_writer(meta, encoder_config=encoder, encoder_threads=1, queue_maxsize=30)
+    assert lerobot_api.attribute(session.writer, "_save_episode_data").writes_arrow_columns
+    states = []
+    try:
+        for episode, frames in enumerate((5, 7)):
+            for i in range(frames):
+                state = np.full(7, episode * 100 + i, np.float32)
+                states.append(state)
+                session.add_frame({"observation.images.front": np.zeros((32, 32, 3), np.uint8), "task": "t",
+                                   "observation.state": state, "action": state,
+                                   "observation.ee_pos": np.zeros(3, np.float32),
+                                   "capture_time_ns": np.full(3, i, np.int64)})
+            session.save_episode()
+    finally:
+        session.finalize()
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(sorted((tmp_path / "ds" / "data").rglob("*.parquet"))[0])
+    assert table.column("index").to_pylist() == list(range(12))  # the second episode continues the first
+    assert table.column("episode_index").to_pylist() == [0] * 5 + [1] * 7
+    assert np.array_equal(np.array(table.column("observation.state").to_pylist(), np.float32), np.stack(states))

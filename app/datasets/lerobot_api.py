@@ -73,7 +73,11 @@ CONTRACT: dict[str, dict[str, tuple[str, ...] | None]] = {
         "DatasetWriter.save_episode": (),
         "DatasetWriter.clear_episode_buffer": (),
         "DatasetWriter.finalize": (),
+        "DatasetWriter._save_episode_data": ("episode_buffer",),
         "embed_images": ("dataset",),
+    },
+    "lerobot.datasets.feature_utils": {
+        "get_hf_features_from_features": ("features",),
     },
     "lerobot.datasets.video_utils": {
         "StreamingVideoEncoder": ("fps", "rgb_encoder", "queue_maxsize", "encoder_threads", "depth_encoder"),
@@ -430,7 +434,63 @@ def open_writer(meta, *, encoder_config, encoder_threads: int | None, queue_maxs
     if attribute(writer, "_streaming_encoder") is not encoder:
         raise LerobotContractError("lerobot's DatasetWriter does not use the streaming encoder it was given")
     remember_task_indices(meta)
+    write_columns_as_arrow(writer, meta)
     return WriterSession(meta, writer, encoder)
+
+
+# Columns lerobot's writer reads back as numpy after writing them (its next episode's first index).
+_COLUMNS_READ_BACK = ("index",)
+
+
+def write_columns_as_arrow(writer, meta) -> None:
+    """lerobot 0.6.1 turns each saved episode into a table with `datasets.Dataset.from_dict`, which
+    encodes numpy columns row by row in Python (0.37 s of a 9 000-frame save, the largest part of
+    it). Given Arrow arrays, `from_dict` casts whole columns instead; the table is the same (the
+    contract test compares them). So this writer object hands its episode-data step the numeric and
+    text columns as Arrow arrays; columns of other kinds, and the index lerobot reads back, stay as
+    they are. On this object only, not on lerobot's class."""
+    import pyarrow as pa
+
+    save_data = attribute(writer, "_save_episode_data")
+    if getattr(save_data, "writes_arrow_columns", False):
+        return
+    hf_features = lerobot_name("lerobot.datasets.feature_utils", "get_hf_features_from_features")(meta.features)
+
+    def save_episode_data(episode_buffer: dict) -> dict:
+        buffer = dict(episode_buffer)
+        for key, feature in hf_features.items():
+            if key in _COLUMNS_READ_BACK or key not in buffer:
+                continue
+            column = arrow_column(buffer[key], feature, pa)
+            if column is not None:
+                buffer[key] = column
+        return save_data(buffer)
+
+    save_episode_data.writes_arrow_columns = True
+    writer._save_episode_data = save_episode_data
+
+
+def arrow_column(values, feature, pa=None):
+    """`values` (a numpy column of an episode) as the Arrow array of the HF `feature` (a scalar
+    `Value`, or a fixed-length `List` of scalars), or None for anything else."""
+    import datasets
+
+    if pa is None:
+        import pyarrow as pa
+    if isinstance(feature, datasets.Value):
+        if feature.dtype == "string":
+            return None
+        array = np.asarray(values)
+        return pa.array(array.astype(feature.pa_type.to_pandas_dtype(), copy=False)) if array.ndim == 1 else None
+    inner = getattr(feature, "feature", None)
+    length = getattr(feature, "length", -1)
+    if isinstance(inner, datasets.Value) and inner.dtype != "string" and isinstance(length, int) and length > 0:
+        array = np.asarray(values)
+        if array.ndim != 2 or array.shape[1] != length:
+            return None
+        flat = np.ascontiguousarray(array, dtype=inner.pa_type.to_pandas_dtype()).reshape(-1)
+        return pa.FixedSizeListArray.from_arrays(pa.array(flat), length)
+    return None
 
 
 def remember_task_indices(meta) -> None:
