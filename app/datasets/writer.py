@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import shutil
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -325,7 +326,9 @@ class EpisodeDatasetWriter:
 
     def _check_encoded_videos(self, files: lerobot_api.EncodedVideoFiles, index: int, length: int) -> None:
         """Each camera's file is there with one frame per row; its stats from a sample of its frames
-        (lerobot's image-stats sampling rule: ~100 frames for an episode of a few hundred)."""
+        (lerobot's image-stats sampling rule: ~100 frames for an episode of a few hundred). The
+        cameras' samples are decoded at once, one thread each (PyAV decodes without the GIL)."""
+        paths = {}
         for key in files.video_keys:
             path = files.path(key)
             if not path.is_file():
@@ -334,8 +337,19 @@ class EpisodeDatasetWriter:
             if frames != length:
                 raise DatasetIntegrityError(f"episode {index} of {self.root} was not saved: the encoded {key} video "
                                             f"holds {frames} frames, the episode has {length} rows")
-            sample = lerobot_api.stats_sample_positions(length)
-            files.set_stats(key, lerobot_api.image_stats(decode_frames_at(path, sample), length))
+            paths[key] = path
+        sample = lerobot_api.stats_sample_positions(length)
+
+        def stats_of(path: Path) -> dict | None:
+            return lerobot_api.image_stats(decode_frames_at(path, sample), length)
+
+        if len(paths) > 1:
+            with ThreadPoolExecutor(max_workers=len(paths), thread_name_prefix="video-stats") as pool:
+                stats = dict(zip(paths, pool.map(stats_of, paths.values())))
+        else:
+            stats = {key: stats_of(path) for key, path in paths.items()}
+        for key, value in stats.items():
+            files.set_stats(key, value)
 
     def _roll_back(self, episode_index: int) -> None:
         try:
