@@ -23,25 +23,32 @@ _RENDER_WINDOW = 600  # renders whose durations the stats keep (20 s at 30 fps)
 
 
 class _TimedSource(SimCameraSource):
-    """Times each render (wall and thread CPU): what a frame costs, without the wait for its deadline."""
+    """Times each render (wall and thread CPU): what a frame costs, without the wait for its deadline.
+    With a `render_lock` shared by several feeds, one renders at a time."""
 
-    def __init__(self, *args, **kwargs) -> None:
+    def __init__(self, *args, render_lock: threading.Lock | None = None, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.renders: collections.deque[tuple[float, float]] = collections.deque(maxlen=_RENDER_WINDOW)
+        self._render_lock = render_lock if render_lock is not None else threading.Lock()
 
     def render(self, *args, **kwargs) -> np.ndarray:
-        wall0, cpu0 = time.perf_counter(), time.thread_time()
-        image = super().render(*args, **kwargs)
-        self.renders.append((time.perf_counter() - wall0, time.thread_time() - cpu0))
+        with self._render_lock:
+            wall0, cpu0 = time.perf_counter(), time.thread_time()
+            image = super().render(*args, **kwargs)
+            self.renders.append((time.perf_counter() - wall0, time.thread_time() - cpu0))
         return image
 
 
 class CameraFeed:
     def __init__(self, name: str, view: str, pose_source: Callable[[], tuple[np.ndarray, float]], scene: SimScene,
-                 *, shared_memory_name: str, width: int = 640, height: int = 480, fps: float = 30.0) -> None:
+                 *, shared_memory_name: str, width: int = 640, height: int = 480, fps: float = 30.0,
+                 render_lock: threading.Lock | None = None) -> None:
+        """Feeds rendering one scene share a `render_lock`: the scene (boxes the gripper moves) is
+        updated by every render, and one render at a time leaves the host a core whatever the
+        feeds' scheduling (they expose together, so they would otherwise render together)."""
         self.name = name
         self.source = _TimedSource(view=view, pose_source=pose_source, scene=scene, width=width, height=height,
-                                   fps=fps)
+                                   fps=fps, render_lock=render_lock)
         self.writer = SharedMemoryFrameWriter(shared_memory_name, width, height, fps)
         self._lock = threading.Lock()
         self._stop = threading.Event()

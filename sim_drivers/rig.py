@@ -124,10 +124,11 @@ class SimulatedRig:
             self.leader.start()
             self._link_leader()
             epoch = time.monotonic() + 0.05
+            render_lock = threading.Lock()
             for cam in spec.cameras:
                 feed = CameraFeed(cam.name, cam.view, self.follower.pose, self.scene,
                                   shared_memory_name=pub.shared_memory_name(self.runtime_dir, cam.name),
-                                  width=cam.width, height=cam.height, fps=cam.fps)
+                                  width=cam.width, height=cam.height, fps=cam.fps, render_lock=render_lock)
                 self.feeds[cam.name] = feed
                 feed.start(epoch)
             self.control = SimRigControlServer(self.runtime_dir / pub.CONTROL_SOCKET, self.execute).start()
