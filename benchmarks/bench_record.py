@@ -422,9 +422,17 @@ def _start_rig_session(config, *, with_writers: bool):
     # The operator's own start/stop presses would toggle recording; the benchmark decides instead.
     session.rig.leader.pop_right_presses = lambda: 0
     session.start_loop()
+    # The loop and the devices' threads scheduled as the daemon schedules them (the simulated
+    # devices' threads get SCHED_FIFO where this can), so the write paths differ in writing only.
+    from app.recording.scheduling import schedule_threads
+
+    session.wait_for_loop_start(10)
+    timing = config.timing
+    scheduling = schedule_threads(session.critical_thread_ids(), realtime_priority=timing.realtime_priority,
+                                  nice=timing.nice).summary()
     session.command("engage")
     _wait(lambda: session.state == SessionState.TELEOP, 30, "the session to engage")
-    _log(f"rig connected and engaged (writers: {with_writers})")
+    _log(f"rig connected and engaged (writers: {with_writers}; scheduling: {scheduling})")
     return session
 
 
@@ -584,9 +592,11 @@ class ProcessCpu:
 
 
 def _sim_config_text(workdir: Path, *, name: str, socket_path: Path, channel: str, idle_s: float,
-                     press_buttons: bool, gop: int = 1, placement: str = "own", runtime_dir: Path | None = None) -> str:
+                     press_buttons: bool, gop: int = 1, placement: str = "own", runtime_dir: Path | None = None,
+                     realtime: bool = True) -> str:
     """config/sim.toml for one benchmark daemon: its own CAN channel, socket, sim-rig directory and
-    dataset root, the raw videos' keyframe interval and the simulators where ``placement`` says."""
+    dataset root, the raw videos' keyframe interval and the simulators where ``placement`` says;
+    without ``realtime``, no thread asks for SCHED_FIFO (runs sharing the machine at once)."""
     import re
 
     text = (REPO / "config" / "sim.toml").read_text()
@@ -597,6 +607,8 @@ def _sim_config_text(workdir: Path, *, name: str, socket_path: Path, channel: st
               ("operator", "press_buttons"): "true" if press_buttons else "false",
               ("sim_rig", "in_recording_process"): "true" if placement == "in-process" else "false",
               ("sim_rig", "runtime_dir"): f'"{runtime_dir or short_runtime_dir()}"'}
+    if not realtime:
+        values[("timing", "realtime_priority")] = "0"
     lines = text.splitlines()
     section = ""
     for i, line in enumerate(lines):
@@ -617,7 +629,7 @@ class DaemonUnderTest:
     and the benchmark's own client on the same socket (polling at 2 Hz, as a light ctl would)."""
 
     def __init__(self, workdir: Path, *, frontend: str, idle_s: float, press_buttons: bool, gop: int = 1,
-                 placement: str = "own"):
+                 placement: str = "own", realtime: bool = True):
         from app.frontends.client import DaemonClient
         from app.frontends.daemon_process import DaemonProcess, daemon_command
 
@@ -631,7 +643,7 @@ class DaemonUnderTest:
         config_path.write_text(_sim_config_text(workdir / "data", name="bench", socket_path=self.socket_path,
                                                 channel=f"bench-can-{os.getpid()}", idle_s=idle_s,
                                                 press_buttons=press_buttons, gop=gop, placement=placement,
-                                                runtime_dir=self.runtime_dir))
+                                                runtime_dir=self.runtime_dir, realtime=realtime))
         self.gop = gop
         self.raw_dir = workdir / "data" / "bench" / "raw"
         self.isr_dir = workdir / "data" / "bench" / "isr"
@@ -749,7 +761,7 @@ def run_isr_teleop(args, workdir: Path, results: list[dict]) -> None:
     """The product's write path as labs run it: the daemon process, headless or with the TUI."""
     frontend = args.frontend
     rig = DaemonUnderTest(workdir / f"isr-teleop-{frontend}", frontend=frontend, idle_s=args.operator_idle_s,
-                          press_buttons=False, gop=args.gop, placement=args.placement)
+                          press_buttons=False, gop=args.gop, placement=args.placement, realtime=not args.parallel)
     sampler = RssSampler(pid=rig.daemon.pid)
     sampler.start()
     probe = MachineStallProbe().start()
@@ -851,7 +863,7 @@ def run_operator_session(args, workdir: Path, results: list[dict]) -> None:
     """The synthetic operator records on its own for --session-s with the TUI attached, as an
     operator's session would go: every episode it saves or that is aborted is reported."""
     rig = DaemonUnderTest(workdir / "session", frontend="tui", idle_s=4.0, press_buttons=True,
-                          placement=args.placement)
+                          placement=args.placement, realtime=not args.parallel)
     try:
         cpu = rig.cpu_meter()
         deadline = time.monotonic() + args.session_s
@@ -950,6 +962,8 @@ def run_lerobot(args, workdir: Path, results: list[dict]) -> None:
     config = replace(config, operator=replace(config.operator, press_buttons=False),
                      sim_rig=replace(config.sim_rig, in_recording_process=args.placement == "in-process",
                                      runtime_dir=short_runtime_dir()))
+    if args.parallel:  # runs sharing the machine at once: no SCHED_FIFO (see --parallel)
+        config = replace(config, timing=replace(config.timing, realtime_priority=0))
     sampler = RssSampler()
     sampler.start()
     session = None
@@ -1393,7 +1407,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="seconds to wait for a save or a standardized copy (default 900)")
     p.add_argument("--parallel", action="store_true",
                    help="run the write paths at the same time (quicker, but they compete for the CPU, so "
-                        "the figures are not comparable; for checking that the benchmark runs)")
+                        "the figures are not comparable; for checking that the benchmark runs). No thread asks "
+                        "for SCHED_FIFO then: several real-time rigs on one machine starve each other's "
+                        "ordinary threads")
     p.add_argument("--workdir", type=Path, default=None,
                    help="where the datasets go (default: a temporary directory, removed afterwards)")
     p.add_argument("--keep", action="store_true", help="keep the datasets written")
@@ -1450,7 +1466,7 @@ def _worker_command(args, mode: str, workdir: Path) -> list[str]:
            "--warmup-s", str(args.warmup_s), "--operator-idle-s", str(args.operator_idle_s),
            "--copy-timeout", str(args.copy_timeout), "--retries", str(args.retries),
            "--estop-trials", str(args.estop_trials), "--session-s", str(args.session_s),
-           "--gops", ",".join(map(str, args.gops))]
+           "--gops", ",".join(map(str, args.gops)), *(["--parallel"] if args.parallel else [])]
 
 
 def run_workers(args, workdir: Path) -> tuple[dict[str, dict], bool]:

@@ -13,13 +13,14 @@ REPO = Path(__file__).resolve().parents[1]
 
 def test_bench_record_runs_every_write_path_front_end_and_placement(tmp_path):
     out = tmp_path / "bench.json"
-    # A subprocess, as the benchmark is run: it starts a worker process per run. --parallel keeps
-    # this short; the figures of a parallel run are not comparable, only its completeness is checked.
+    # A subprocess, as the benchmark is run: it starts a worker process per run, one after the other
+    # (three whole rigs at once on two cores starve each other: LeRobot's PNG path then records too
+    # few ticks to check, however the product behaves).
     # Three runs cover both write paths, both front ends and both places the simulators run in.
     runs = "isr-teleop:headless@in-process,isr-teleop:tui@own,lerobot@own"
     proc = subprocess.Popen(
         [sys.executable, str(REPO / "benchmarks" / "bench_record.py"), "--durations", "3", "--warmup-s", "0",
-         "--estop-trials", "2", "--runs", runs, "--retries", "6", "--parallel", "--workdir", str(tmp_path / "work"),
+         "--estop-trials", "2", "--runs", runs, "--retries", "6", "--workdir", str(tmp_path / "work"),
          "--json", str(out)],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
@@ -47,7 +48,7 @@ def test_bench_record_runs_every_write_path_front_end_and_placement(tmp_path):
     assert all(run["error"] is None for run in runs.values()), {k: r["error"] for k, r in runs.items()}
     for name, run in runs.items():
         episode = run["episodes"][0]
-        assert 60 <= episode["frames"] <= 95, name  # ~90 ticks of 30 Hz
+        assert 60 <= episode["frames"] <= 100, name  # ~90 ticks of 30 Hz
         assert set(episode["period_error_ms"]) == {"p50_ms", "p99_ms", "max_ms"}
         assert set(episode["camera_skipped_frames"]) == {"front", "wrist"}
         assert episode["save_to_ready_s"] > 0

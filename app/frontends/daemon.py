@@ -157,9 +157,7 @@ class Daemon:
         return {"ok": True, "accepted": "reconnect_cameras", "cameras": ended}
 
     def _schedule_io_threads(self) -> None:
-        threads = dict(self.session.rig.io_thread_ids())
-        if self.session.control_thread_id is not None:
-            threads["control-tick"] = self.session.control_thread_id
+        threads = self.session.critical_thread_ids()
         known = {t.name: t.native_id for t in self.scheduling.threads}
         changed = {name: tid for name, tid in threads.items() if known.get(name) != tid}
         if changed:

@@ -213,6 +213,14 @@ class Session:
             time.sleep(0.005)
         return self.control_thread_id is not None
 
+    def critical_thread_ids(self) -> dict[str, int]:
+        """Name -> native id of the threads `[timing]` scheduling raises: the control tick and the
+        devices' I/O threads (a camera reconnect starts a new one, so ask again after one)."""
+        threads = dict(self.rig.io_thread_ids())
+        if self.control_thread_id is not None:
+            threads["control-tick"] = self.control_thread_id
+        return threads
+
     def stop_loop(self) -> None:
         self._stop.set()
         if self._thread is not None:
