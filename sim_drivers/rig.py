@@ -14,6 +14,7 @@ The operator's clock lives here: its day starts when the process starts and agai
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import signal
@@ -352,8 +353,19 @@ def run_sim_rig(spec: SimRigSpec, *, owner_pid: int | None = None, announce: Cal
     # Short GIL slices: the leader's replies and the CAN stream answer on time while a camera renders.
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     rig = SimulatedRig(spec, owner_pid=owner_pid, schedule=schedule)
-    reason = rig.run(on_ready=(lambda p: announce(describe(p) + "\nrunning; stop with Ctrl-C or SIGTERM"))
-                     if announce else None)
+
+    def ready(publication: pub.SimRigPublication) -> None:
+        # What this process holds once its devices run (numpy, pinocchio, the scene: tens of thousands of
+        # objects) lives as long as it does. Left to the cycle collector, a full collection walks it
+        # all holding the GIL, about once a minute with a CAN stream allocating 3 040 frames a second,
+        # and every simulated device waits: renders came 30-40 ms late then, and the recording tick
+        # recorded a repeated frame. Frozen after one collection, it is never walked again.
+        gc.collect()
+        gc.freeze()
+        if announce:
+            announce(describe(publication) + "\nrunning; stop with Ctrl-C or SIGTERM")
+
+    reason = rig.run(on_ready=ready)
     if announce:
         announce(f"simulated rig stopped ({reason})")
     return 0

@@ -6,6 +6,7 @@ from __future__ import annotations
 import inspect
 import queue
 import threading
+from pathlib import Path
 from importlib.metadata import version
 
 import numpy as np
@@ -32,12 +33,17 @@ def test_each_name_exists_and_takes_the_parameters_the_product_passes(module, do
     assert not missing, f"{module}.{dotted}{inspect.signature(obj)} lacks {missing}"
 
 
-def test_the_run_time_attributes_exist_on_a_real_writer_session(tmp_path):
+def _one_camera_writer(root: Path, *, gop: int) -> lerobot_api.WriterSession:
+    """lerobot's writer, as the product opens it, on a new one-camera (32 x 32) dataset at `root`."""
     features = build_features(("front",), height=32, width=32)
-    meta = lerobot_api.create_metadata(repo_id="local/contract", fps=30, robot_type="piper", root=tmp_path / "ds",
+    meta = lerobot_api.create_metadata(repo_id="local/contract", fps=30, robot_type="piper", root=root,
                                        features={k: {**v, "shape": tuple(v["shape"])} for k, v in features.items()})
-    encoder = lerobot_api.rgb_encoder_config(vcodec="h264", crf=30, preset="ultrafast", gop=2)
-    session = lerobot_api.open_writer(meta, encoder_config=encoder, encoder_threads=1, queue_maxsize=30)
+    encoder = lerobot_api.rgb_encoder_config(vcodec="h264", crf=30, preset="ultrafast", gop=gop)
+    return lerobot_api.open_writer(meta, encoder_config=encoder, encoder_threads=1, queue_maxsize=30)
+
+
+def test_the_run_time_attributes_exist_on_a_real_writer_session(tmp_path):
+    session = _one_camera_writer(tmp_path / "ds", gop=2)
     try:
         attributes = lerobot_api.INSTANCE_ATTRIBUTES
         for name in attributes["LeRobotDatasetMetadata"]:
@@ -222,11 +228,7 @@ def test_episode_columns_handed_as_arrow_make_the_table_lerobots_own_path_makes(
 
 
 def test_a_writer_handing_arrow_columns_saves_episodes_lerobot_reads_back(tmp_path):
-    features = build_features(("front",), height=32, width=32)
-    meta = lerobot_api.create_metadata(repo_id="local/contract", fps=30, robot_type="piper", root=tmp_path / "ds",
-                                       features={k: {**v, "shape": tuple(v["shape"])} for k, v in features.items()})
-    encoder = lerobot_api.rgb_encoder_config(vcodec="h264", crf=30, preset="ultrafast", gop=1)
-    session = lerobot_api.open_writer(meta, encoder_config=encoder, encoder_threads=1, queue_maxsize=30)
+    session = _one_camera_writer(tmp_path / "ds", gop=1)
     assert lerobot_api.attribute(session.writer, "_save_episode_data").writes_arrow_columns
     states = []
     try:

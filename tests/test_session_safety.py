@@ -354,12 +354,27 @@ def test_stale_follower_aborts_the_episode(session, rig):
     assert "follower feedback lost" in session.messages[-1]
 
 
-def test_a_frame_due_within_jitter_is_waited_for_not_repeated(session, rig):
+def _recording(session, rig) -> Clock:
+    """The session recording, past its engage ramp, on a fake clock."""
     clock = Clock(rig)
     clock.tick(session, 1, leader_pose=POSE)
     session.command("start")
     clock.tick(session, int(CONFIG.safety.engage_ramp_s / PERIOD) + 60, leader_pose=POSE)
     assert session.state == SessionState.RECORDING
+    return clock
+
+
+def _next_tick_with_a_fresh_wrist_frame(session, rig, clock: Clock) -> None:
+    clock.t += PERIOD
+    rig.leader.set(POSE, clock.t)
+    rig.follower.t = clock.t
+    rig.cameras["wrist"].index += 1
+    rig.cameras["wrist"].t = clock.t - 0.01
+    session.tick(clock.t)
+
+
+def test_a_frame_due_within_jitter_is_waited_for_not_repeated(session, rig):
+    clock = _recording(session, rig)
     late = rig.cameras["front"]
     waited = []
 
@@ -369,12 +384,7 @@ def test_a_frame_due_within_jitter_is_waited_for_not_repeated(session, rig):
 
     late.wait_for_frame = next_frame
     # The front camera does not advance: its next frame is a millisecond late at this tick.
-    clock.t += PERIOD
-    rig.leader.set(POSE, clock.t)
-    rig.follower.t = clock.t
-    rig.cameras["wrist"].index += 1
-    rig.cameras["wrist"].t = clock.t - 0.01
-    session.tick(clock.t)
+    _next_tick_with_a_fresh_wrist_frame(session, rig, clock)
     assert waited and waited[0] <= PERIOD / 3
     assert session._timing.camera_repeats["front"] == 0
 
@@ -382,11 +392,7 @@ def test_a_frame_due_within_jitter_is_waited_for_not_repeated(session, rig):
 def test_a_frame_that_arrives_during_the_tick_is_left_for_the_next_one(session, rig):
     # The tick asks for the frame that had arrived by its own start: one coming in while the tick
     # works (e.g. its leader read) belongs to the next tick, so neither tick skips or repeats.
-    clock = Clock(rig)
-    clock.tick(session, 1, leader_pose=POSE)
-    session.command("start")
-    clock.tick(session, int(CONFIG.safety.engage_ramp_s / PERIOD) + 60, leader_pose=POSE)
-    assert session.state == SessionState.RECORDING
+    clock = _recording(session, rig)
     front = rig.cameras["front"]
     asked = []
     recorded_before = front.index
@@ -398,12 +404,7 @@ def test_a_frame_that_arrives_during_the_tick_is_left_for_the_next_one(session, 
         return newer if newer.t_monotonic <= t_monotonic else fresh
 
     front.latest_by = latest_by
-    clock.t += PERIOD
-    rig.leader.set(POSE, clock.t)
-    rig.follower.t = clock.t
-    rig.cameras["wrist"].index += 1
-    rig.cameras["wrist"].t = clock.t - 0.01
-    session.tick(clock.t)
+    _next_tick_with_a_fresh_wrist_frame(session, rig, clock)
     assert asked == [clock.t]
     assert session._last_frame_index["front"] == recorded_before + 1
     assert session._timing.camera_skipped["front"] == 0
