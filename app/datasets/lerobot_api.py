@@ -446,11 +446,9 @@ def write_columns_as_arrow(writer, meta) -> None:
     """lerobot 0.6.1 turns each saved episode into a table with `datasets.Dataset.from_dict`, which
     encodes numpy columns row by row in Python (0.37 s of a 9 000-frame save, the largest part of
     it). Given Arrow arrays, `from_dict` casts whole columns instead; the table is the same (the
-    contract test compares them). So this writer object hands its episode-data step the numeric and
-    text columns as Arrow arrays; columns of other kinds, and the index lerobot reads back, stay as
+    contract test compares them). So this writer object hands its episode-data step the numeric
+    columns as Arrow arrays; columns of other kinds, and the index lerobot reads back, stay as
     they are. On this object only, not on lerobot's class."""
-    import pyarrow as pa
-
     save_data = attribute(writer, "_save_episode_data")
     if getattr(save_data, "writes_arrow_columns", False):
         return
@@ -461,7 +459,7 @@ def write_columns_as_arrow(writer, meta) -> None:
         for key, feature in hf_features.items():
             if key in _COLUMNS_READ_BACK or key not in buffer:
                 continue
-            column = arrow_column(buffer[key], feature, pa)
+            column = arrow_column(buffer[key], feature)
             if column is not None:
                 buffer[key] = column
         return save_data(buffer)
@@ -470,13 +468,11 @@ def write_columns_as_arrow(writer, meta) -> None:
     writer._save_episode_data = save_episode_data
 
 
-def arrow_column(values, feature, pa=None):
-    """`values` (a numpy column of an episode) as the Arrow array of the HF `feature` (a scalar
-    `Value`, or a fixed-length `List` of scalars), or None for anything else."""
+def arrow_column(values, feature):
+    """`values` (a numpy column of an episode) as the Arrow array of the HF `feature` (a numeric
+    `Value`, or a fixed-length `List` of them), or None for anything else."""
     import datasets
-
-    if pa is None:
-        import pyarrow as pa
+    import pyarrow as pa
     if isinstance(feature, datasets.Value):
         if feature.dtype == "string":
             return None

@@ -343,13 +343,9 @@ class EpisodeDatasetWriter:
         def stats_of(path: Path) -> dict | None:
             return lerobot_api.image_stats(decode_frames_at(path, sample), length)
 
-        if len(paths) > 1:
-            with ThreadPoolExecutor(max_workers=len(paths), thread_name_prefix="video-stats") as pool:
-                stats = dict(zip(paths, pool.map(stats_of, paths.values())))
-        else:
-            stats = {key: stats_of(path) for key, path in paths.items()}
-        for key, value in stats.items():
-            files.set_stats(key, value)
+        with ThreadPoolExecutor(max_workers=max(1, len(paths)), thread_name_prefix="video-stats") as pool:
+            for key, stats in zip(paths, pool.map(stats_of, paths.values())):
+                files.set_stats(key, stats)
 
     def _roll_back(self, episode_index: int) -> None:
         try:

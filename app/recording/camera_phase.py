@@ -55,7 +55,6 @@ class CameraPhaseLock:
         self._window = int(window)
         self._errors: dict[str, collections.deque[float]] = {}
         self._last_arrival: dict[str, float] = {}
-        self.total_correction_s = 0.0
 
     def phase_errors_s(self) -> dict[str, float]:
         """Each camera's median phase error (s): > 0 means its frames arrive earlier than wanted
@@ -85,7 +84,6 @@ class CameraPhaseLock:
         if abs(error) < self.deadband_s:
             return 0.0
         correction = -max(-self.max_slew_s, min(self.max_slew_s, self.gain * error))
-        self.total_correction_s += correction
         # The next deadline moves by `correction`, and so does every age measured against it: the
         # stored errors shift with it, so the median does not lag behind the correction made.
         for errors in self._errors.values():

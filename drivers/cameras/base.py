@@ -321,8 +321,7 @@ class Camera:
             if depth is not None:
                 depth.flags.writeable = False
             with self._cond:
-                if not self._previous_was_read:
-                    self._overwritten_unread += 1  # it leaves the history unread: no consumer can get it now
+                self._pass_previous()  # it leaves the history: unread, no consumer can get it now
                 self._previous, self._previous_was_read = self._latest, self._latest_was_read
                 self._latest = CameraFrame(
                     image=image,
