@@ -172,6 +172,29 @@ async def test_task_dialog_sets_the_task_and_estop_works_while_it_is_open(tmp_pa
 
 
 @run_async
+async def test_the_terminal_driver_is_told_which_keys_are_the_estop_on_each_screen(tmp_path):
+    """What the real terminal driver asks on its input thread before a key reaches the loop: x is the
+    e-stop on the main screen and over dialogs, a letter while the task is typed; ctrl+x always."""
+    with FakeDaemon(tmp_path / "fake.sock", "recording", launched_by="tui") as daemon:
+        app = attached_app(daemon)
+        async with app.run_test(size=SIZE) as pilot:
+            await attached(pilot)
+            assert app.is_estop_key("x") and app.is_estop_key("ctrl+x")
+            assert not app.is_estop_key("r") and not app.is_estop_key("X")
+            await pilot.press("t")
+            assert isinstance(app.screen, TaskDialog)
+            assert not app.is_estop_key("x") and app.is_estop_key("ctrl+x")
+            await pilot.press("escape")
+            await pilot.press("q")
+            assert isinstance(app.screen, QuitDialog)
+            assert app.is_estop_key("x")
+            app.send_estop()  # from this thread, as the driver does from its own
+            await wait_for(pilot, lambda: sent(daemon) == ["estop"], "the e-stop")
+            await pilot.press("escape")
+        app.client.close()
+
+
+@run_async
 async def test_quitting_a_daemon_started_by_the_tui_asks_while_recording_then_shuts_it_down(tmp_path):
     with FakeDaemon(tmp_path / "fake.sock", "recording", launched_by="tui") as daemon:
         app = attached_app(daemon)

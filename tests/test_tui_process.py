@@ -110,3 +110,42 @@ def _alive(pid: int) -> bool:
             return stat.read().rsplit(")", 1)[1].split()[0] != "Z"
     except FileNotFoundError:
         return False
+
+
+def _thread_niceness(pid: int) -> list[int]:
+    nices = []
+    for entry in os.listdir(f"/proc/{pid}/task"):
+        with contextlib.suppress(ProcessLookupError):
+            nices.append(os.getpriority(os.PRIO_PROCESS, int(entry)))
+    return nices
+
+
+def test_the_estop_key_is_sent_from_the_terminal_input_thread_once_and_typing_stays_typing(tmp_path):
+    """The real terminal driver: x sends the e-stop before the key reaches the app's loop, and only
+    once; in the task dialog x is a letter and ctrl+x the e-stop; the thread that reads the keys keeps
+    the caller's priority while the rest of the screen runs at UI_NICENESS."""
+    from fake_daemon import FakeDaemon
+
+    from app.frontends.tui.terminal_driver import UI_NICENESS
+
+    with FakeDaemon(tmp_path / "fake.sock") as daemon:
+        tui = TerminalProcess([sys.executable, "-m", "app", "tui", "--attach", "--socket", str(daemon.socket_path)],
+                              cwd=REPO)
+        try:
+            wait_until(lambda: b"pick_place" in tui.output, 60, what="the TUI's first snapshot on screen")
+            mine, nices = os.getpriority(os.PRIO_PROCESS, 0), _thread_niceness(tui.proc.pid)
+            assert nices.count(mine) == 1, nices  # the input thread alone
+            assert nices.count(min(19, mine + UI_NICENESS)) == len(nices) - 1, nices
+            tui.press(b"x")
+            wait_until(lambda: daemon.backend.command_names == ["estop"], 10, what="the e-stop")
+            tui.press(b"t")
+            wait_until(lambda: b"Enter saves" in tui.output, 10, what="the task dialog")
+            tui.press(b"x")  # typed into the task
+            tui.press(b"\x18")  # ctrl+x
+            wait_until(lambda: daemon.backend.command_names == ["estop", "estop"], 10, what="the e-stop over typing")
+            tui.press(b"\r")  # Enter: the task is set, through the app's loop after every key before it
+            wait_until(lambda: "set_task" in daemon.backend.command_names, 10, what="the task set")
+            assert daemon.backend.command_names == ["estop", "estop", "set_task"]
+            assert daemon.backend.task.endswith("x")
+        finally:
+            tui.kill_with_its_terminal()

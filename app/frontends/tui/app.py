@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import enum
+import gc
 import logging
 import os
 import signal
@@ -34,8 +35,8 @@ from textual.screen import ModalScreen, Screen
 from textual.widgets import Button, Footer, Header, Input, Label, ProgressBar, Static
 
 from app.frontends.client import ConnectionStatus, DaemonClient, NotConnectedError
-from app.recording.snapshot import EventKind, SessionState
 from app.frontends.tui.preview import IsrPreview, load_preview
+from app.frontends.tui.terminal_driver import OperatorTerminalDriver
 from app.frontends.tui.widgets import (
     AlertBar,
     CopyProgress,
@@ -52,14 +53,11 @@ from app.frontends.tui.widgets import (
     format_duration,
     joint_rows,
 )
+from app.recording.snapshot import EventKind, SessionState
 
 log = logging.getLogger(__name__)
 
 SNAPSHOT_INTERVAL_S = 0.1  # the screen follows the daemon at 10 Hz
-# The screen runs at a lower CPU priority than anything of the recording: on a 2-core machine a
-# redraw that takes a core at the wrong moment would otherwise delay a thread of the daemon that
-# holds the interpreter lock the control tick is waiting for. The preview process goes lower still.
-UI_NICENESS = 10
 MESSAGE_KINDS = (EventKind.MESSAGE, EventKind.EPISODE, EventKind.ALERT, EventKind.ESTOP, EventKind.FAILED)
 
 PreviewLoader = Callable[[int], IsrPreview]
@@ -99,9 +97,18 @@ class ProcessPreviewLoader:
             self._pool = None
 
 
+def freeze_heap() -> None:
+    """Moves everything alive now (the modules, the widgets of the drawn screen) out of the cycle
+    collector's sight: a full collection over that heap holds the interpreter lock for 20-50 ms every
+    few seconds, and the e-stop key is parsed on a thread that needs the lock. Later collections scan
+    only what the screen allocates after this."""
+    gc.collect()
+    gc.freeze()
+
+
 def _lower_priority() -> None:
     with contextlib.suppress(OSError):
-        os.nice(5)  # on top of the screen's own UI_NICENESS, which the process inherits
+        os.nice(5)  # below the screen's threads, whose policy it inherits (where SCHED_IDLE was refused)
 
 
 # ------------------------------------------------------------------ dialogs
@@ -313,6 +320,8 @@ class MainScreen(Screen):
             self.query_one(AlertBar).alerts = (f"cannot show the session: {type(exc).__name__}: {exc}",)
 
     def _show(self, snapshot, phase: str) -> None:
+        if self.last_snapshot is None and self.app.freeze_heap_when_drawn:
+            self.app.call_after_refresh(freeze_heap)
         self.last_snapshot = snapshot
         banner = self.query_one(StateBanner)
         banner.state = "lost" if phase == Phase.LOST else snapshot.state
@@ -425,8 +434,9 @@ class TeleopApp(App[int]):
 
     def __init__(self, client: DaemonClient, *, daemon=None, detach_on_quit: bool = False,
                  preview_loader: PreviewLoader | None = None, screenshot_dir: Path | None = None,
-                 sub_title: str | None = None):
-        super().__init__()
+                 sub_title: str | None = None, driver_class=None, freeze_heap_when_drawn: bool = False):
+        super().__init__(driver_class=driver_class)
+        self.freeze_heap_when_drawn = freeze_heap_when_drawn
         self.client = client
         self.daemon = daemon  # a DaemonProcess this screen started, or None
         self.detach_on_quit = detach_on_quit
@@ -523,12 +533,12 @@ class TeleopApp(App[int]):
         future.add_done_callback(lambda f: self._on_app_thread(self._show_reply, cmd, f, notify_reply))
         return True
 
-    def _on_app_thread(self, function, *args) -> None:
+    def _on_app_thread(self, function, *args, **kwargs) -> None:
         if threading.get_ident() == self._thread_id:
-            function(*args)
+            function(*args, **kwargs)
         else:
             with contextlib.suppress(RuntimeError):  # the app is shutting down
-                self.call_from_thread(function, *args)
+                self.call_from_thread(function, *args, **kwargs)
 
     def _show_reply(self, cmd: str, future, notify_reply: bool) -> None:
         try:
@@ -543,13 +553,30 @@ class TeleopApp(App[int]):
             self.notify(reply.get("message") or (f"reconnecting {', '.join(cameras)}" if cameras else "done"))
 
     def action_estop(self) -> None:
-        # The daemon sends the stop frame from its socket thread as soon as the line arrives.
+        self.send_estop()
+
+    def send_estop(self) -> None:
+        """Sends the emergency stop now, from whichever thread calls: the terminal driver's input
+        thread sends it before the key reaches this app's loop. The daemon sends the stop frame from
+        its socket thread as soon as the line arrives."""
         try:
             self.client.send("estop")
         except NotConnectedError as exc:
             log.error("emergency stop not sent: %s", exc)
-            self.notify(f"EMERGENCY STOP NOT SENT: {exc} — use the arm's own stop", severity="error",
-                        timeout=10)
+            self._on_app_thread(self.notify, f"EMERGENCY STOP NOT SENT: {exc} — use the arm's own stop",
+                                severity="error", timeout=10)
+
+    def is_estop_key(self, key: str) -> bool:
+        """ctrl+x always; x wherever no text is being typed (the bindings above, decided here for the
+        terminal driver's input thread, which asks before the key reaches this app's loop)."""
+        if key == "ctrl+x":
+            return True
+        if key != "x":
+            return False
+        try:
+            return not isinstance(self.focused, Input)
+        except Exception:  # noqa: BLE001 - no screen yet: the key goes the ordinary way, to the bindings
+            return False
 
     # -------------------------------------------------------------- the ISR preview
     @property
@@ -730,12 +757,12 @@ def run_tui(*, socket_path: Path, attach: bool, config=None, config_path: Path |
                                      socket_path=socket_path, launched_by="tui")
             daemon = DaemonProcess(command, socket_path=socket_path,
                                    log_path=dataset_dir / "isr-teleop-daemon.log").start()
-    with contextlib.suppress(OSError):
-        os.nice(UI_NICENESS)  # after starting the daemon, which keeps the caller's priority
-    client = DaemonClient(socket_path).start()
+    client = DaemonClient(socket_path, rate_hz=1.0 / SNAPSHOT_INTERVAL_S).start()  # what the screen draws
     try:
         with terminal_kept_for_textual(log_path):
-            app = TeleopApp(client, daemon=daemon, detach_on_quit=attach)
+            # The driver lowers this process's threads to UI_NICENESS, all but the one reading keys.
+            app = TeleopApp(client, daemon=daemon, detach_on_quit=attach, driver_class=OperatorTerminalDriver,
+                            freeze_heap_when_drawn=True)
             app.run()
     finally:
         client.close()
