@@ -714,10 +714,11 @@ class DaemonUnderTest:
 
         return read_recording_meta(self.raw_dir).get("episodes", {}).get(str(episode_index))
 
-    def estop_latency(self, trials: int) -> list[float]:
-        """Key (TUI) or ctl (headless) -> the e-stop frame on the bus, per trial, in ms; the arm is
-        reset and engaged again between trials."""
-        latencies = []
+    def estop_latency(self, trials: int) -> tuple[list[float], list[float]]:
+        """Key (TUI) or ctl (headless) -> the e-stop frame on the bus, per trial, in ms, and of that the
+        daemon's part (its socket thread handling the line -> the frame sent); the arm is reset and
+        engaged again between trials."""
+        latencies, in_daemon = [], []
         self.client.pop_events()
         for _ in range(trials):
             t0 = time.monotonic()
@@ -729,12 +730,13 @@ class DaemonUnderTest:
                           "the e-stop event")
             if event.data.get("sent_monotonic") is not None:
                 latencies.append((event.data["sent_monotonic"] - t0) * 1e3)
+                in_daemon.append((event.data["sent_monotonic"] - event.data["requested_monotonic"]) * 1e3)
             _wait(lambda: self.status()["state"] == "estop", 10, "the e-stop state")
             self.command("reset")
             _wait(lambda: self.status()["state"] == "idle", 30, "the reset")
             self.command("engage")
             _wait(lambda: self.status()["state"] == "teleop", 30, "engaged again")
-        return latencies
+        return latencies, in_daemon
 
     def close(self) -> None:
         try:
@@ -843,7 +845,8 @@ def run_isr_teleop(args, workdir: Path, results: list[dict]) -> None:
                  f"{(r.get('machine_stalls') or {}).get('during_stall')} of {(r.get('late_ticks') or {}).get('over_10ms')}")
         if args.estop_trials:
             _log(f"isr-teleop {frontend}: {args.estop_trials} e-stops")
-            results.append({"estop_latency_ms": rig.estop_latency(args.estop_trials), "duration_s": "estop"})
+            latencies, in_daemon = rig.estop_latency(args.estop_trials)
+            results.append({"estop_latency_ms": latencies, "estop_in_daemon_ms": in_daemon, "duration_s": "estop"})
     finally:
         probe.stop()
         sampler.stop()
@@ -1310,17 +1313,19 @@ def report(args, machine: dict, load_start, load_end, runs: dict, command: str) 
 def estop_table(runs: dict) -> str:
     lines = []
     for mode, run in runs.items():
-        trials = next((e["estop_latency_ms"] for e in run.get("episodes", []) if "estop_latency_ms" in e), None)
-        if not trials:
+        entry = next((e for e in run.get("episodes", []) if "estop_latency_ms" in e), None)
+        if not entry or not entry["estop_latency_ms"]:
             continue
-        values = np.asarray(trials)
+        values = np.asarray(entry["estop_latency_ms"])
         p99 = float(np.percentile(values, 99))
+        in_daemon = np.asarray(entry.get("estop_in_daemon_ms") or [np.nan])
         lines.append(f"| {run_title(mode)} | {len(values)} | {np.percentile(values, 50):.2f} | {p99:.2f}"
-                     f"{_mark(p99 < TARGET_ESTOP_P99_MS)} | {values.max():.2f} |")
+                     f"{_mark(p99 < TARGET_ESTOP_P99_MS)} | {values.max():.2f} | {np.percentile(in_daemon, 50):.2f} / "
+                     f"{in_daemon.max():.2f} |")
     if not lines:
         return ""
-    return "\n".join([f"| front end | trials | p50 (ms) | p99 (ms), target < {TARGET_ESTOP_P99_MS:g} | max (ms) |",
-                      "|---|---:|---:|---:|---:|", *lines])
+    return "\n".join([f"| front end | trials | p50 (ms) | p99 (ms), target < {TARGET_ESTOP_P99_MS:g} | max (ms) | "
+                      "of which in the daemon, p50 / max (ms) |", "|---|---:|---:|---:|---:|---:|", *lines])
 
 
 def session_table(run: dict, args) -> str:
