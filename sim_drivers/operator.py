@@ -20,8 +20,10 @@ episode by episode, from per-episode random generators seeded with `(seed, episo
 from __future__ import annotations
 
 import bisect
+import contextlib
+import os
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -204,7 +206,9 @@ class SyntheticOperator:
     on a clock the caller owns). Episode `k` uses style `styles[k % len(styles)]`; `episode_schedule(k)`
     says when its start and stop presses happen. `duration_scale` multiplies every motion and pause
     (0.3 gives ~4 s episodes for tests); the joint speed limit still applies, so very small scales
-    are stretched back where a move would be too fast.
+    are stretched back where a move would be too fast. With `plan_ahead`, sampling the last planned
+    cycle plans the next one on a thread of its own (the simulated rig's leader stream samples it);
+    the motion is the same either way.
     """
 
     def __init__(
@@ -220,6 +224,7 @@ class SyntheticOperator:
         zones_xy: Sequence[tuple[float, float]] = DEFAULT_ZONES_XY,
         table_z_m: float = TABLE_Z_M,
         kinematics: PiperKinematics | None = None,
+        plan_ahead: bool = False,
     ) -> None:
         styles = tuple(styles)
         if not styles:
@@ -249,9 +254,12 @@ class SyntheticOperator:
         self.home_q = self._ik.solve(HOME_TCP_M + (0, 0, table_z_m), HOME_PITCH_RAD, 0.0, 0.0,
                                      np.array([0.0, 1.0, -1.0, 0.0, 0.8, 0.0]))
         self._check_limits(self.home_q, "home")
+        self.plan_ahead = bool(plan_ahead)
         self._cycles: list[_Cycle] = []
         self._cycle_begins: list[float] = []
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # the planned cycles
+        self._planning = threading.Lock()  # one planner at a time: the IK's solver data is not shared
+        self.planner: threading.Thread | None = None  # the latest plan-ahead thread (tests join it)
         tremor_rng = np.random.default_rng([self.seed, 1_000_003])
         self._tremor_freq_hz = tremor_rng.uniform(4.0, 9.0, size=(2, 6))
         self._tremor_phase = tremor_rng.uniform(0, 2 * np.pi, size=(2, 6))
@@ -263,10 +271,11 @@ class SyntheticOperator:
     def episode_schedule(self, k: int) -> EpisodeWindow:
         if k < 0:
             raise ValueError(f"episode index must be >= 0, got {k}")
-        with self._lock:
-            while len(self._cycles) <= k:
-                self._plan_next_cycle()
-            return self._cycles[k].window
+        while True:
+            with self._lock:
+                if len(self._cycles) > k:
+                    return self._cycles[k].window
+            self._plan_until(lambda: len(self._cycles) > k)
 
     def episodes_until(self, t: float) -> list[EpisodeWindow]:
         """Every episode whose stop press happens at or before operator time `t`."""
@@ -299,12 +308,57 @@ class SyntheticOperator:
         left = cycle.grip_on_s <= t < cycle.grip_off_s
         return OperatorSample(joints, float(np.clip(value[6], 0.0, 1.0)), left, right)
 
+    @property
+    def planned_cycles(self) -> int:
+        with self._lock:
+            return len(self._cycles)
+
     # ------------------------------------------------------------------ time lookup
     def _cycle_at(self, t: float) -> _Cycle:
+        def covered() -> bool:
+            return bool(self._cycles) and self._cycles[-1].end_s > t
+
+        while True:
+            with self._lock:
+                if covered():
+                    cycle = self._cycles[bisect.bisect_right(self._cycle_begins, t) - 1]
+                    last_planned = len(self._cycles) if cycle is self._cycles[-1] else None
+                    break
+            self._plan_until(covered)
+        if self.plan_ahead and last_planned is not None and not self._planning.locked():
+            self._start_planner(last_planned)
+        return cycle
+
+    def _start_planner(self, count: int) -> None:
+        """Plans the next cycle on a thread of its own while this one plays: planning is 6-20 ms of
+        inverse kinematics, which the caller (the simulated leader's stream) would otherwise spend
+        between two samples at every cycle boundary."""
+        def plan() -> None:
+            with contextlib.suppress(OSError):  # the caller may be a SCHED_FIFO device thread
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            self._plan_until(lambda: len(self._cycles) > count)
+
+        thread = threading.Thread(target=plan, name="operator-planner", daemon=True)
         with self._lock:
-            while not self._cycles or self._cycles[-1].end_s <= t:
-                self._plan_next_cycle()
-            return self._cycles[bisect.bisect_right(self._cycle_begins, t) - 1]
+            if self.planner is not None and self.planner.is_alive():
+                return
+            self.planner = thread
+        thread.start()
+
+    def _plan_until(self, done: Callable[[], bool]) -> None:
+        """Plans cycles until ``done()`` (checked under the cycles' lock), one planner at a time; the
+        cycles' lock is not held while planning, so sampling a planned cycle never waits for it."""
+        with self._planning:
+            while True:
+                with self._lock:
+                    if done():
+                        return
+                    previous = self._cycles[-1] if self._cycles else None
+                    k = len(self._cycles)
+                cycle = self._next_cycle(k, previous)
+                with self._lock:
+                    self._cycles.append(cycle)
+                    self._cycle_begins.append(cycle.begin_s)
 
     def _tremor(self, t: float, cycle: _Cycle) -> np.ndarray:
         """A hand on the leader is never perfectly still; off the leader it is (no tremor)."""
@@ -327,9 +381,8 @@ class SyntheticOperator:
             joints = ", ".join(f"J{i + 1}={q[i]:.3f}" for i in bad)
             raise ValueError(f"planned {what} pose is outside the joint limits (with margin): {joints}")
 
-    def _plan_next_cycle(self) -> None:
-        k = len(self._cycles)
-        begin = self._cycles[-1].end_s if self._cycles else 0.0
+    def _next_cycle(self, k: int, previous: _Cycle | None) -> _Cycle:
+        begin = previous.end_s if previous is not None else 0.0
         style = self.style_of(k)
         profile = STYLE_PROFILES[style]
         rng = np.random.default_rng([self.seed, k])
@@ -338,7 +391,7 @@ class SyntheticOperator:
         if k == 0:
             pick_xy = np.array(self.zones_xy[0])
         else:
-            pick_xy = np.array(self._cycles[-1].window.place_xy)
+            pick_xy = np.array(previous.window.place_xy)
         place_xy = np.array(self.zones_xy[1 - zone_from]) + rng.uniform(-0.015, 0.015, size=2)
 
         plan = _Plan(times=[0.0], values=[np.append(self.home_q, 1.0)])
@@ -353,9 +406,7 @@ class SyntheticOperator:
         values = np.array([plan.values[0], *plan.values, plan.values[-1]])
         window = EpisodeWindow(k, style, start_s, stop_s, (float(pick_xy[0]), float(pick_xy[1])),
                                (float(place_xy[0]), float(place_xy[1])))
-        self._cycles.append(_Cycle(window, begin, end_s, times, values,
-                                   grip_on_s=start_s - GRIP_ON_BEFORE_START_S, grip_off_s=end_s))
-        self._cycle_begins.append(begin)
+        return _Cycle(window, begin, end_s, times, values, grip_on_s=start_s - GRIP_ON_BEFORE_START_S, grip_off_s=end_s)
 
     def _pose(self, xyz: np.ndarray, pitch: float, wrist: tuple[float, float], seed_q: np.ndarray,
               what: str) -> np.ndarray:

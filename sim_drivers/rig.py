@@ -114,7 +114,7 @@ class SimulatedRig:
         try:
             pub.remove_publication(self.runtime_dir)  # the lock is ours: any publication is stale
             self.operator = SyntheticOperator(styles=spec.operator.styles, seed=spec.operator.seed,
-                                              idle_s=spec.operator.idle_s)
+                                              idle_s=spec.operator.idle_s, plan_ahead=True)
             ensure_registered()
             can_path = self.runtime_dir / pub.CAN_SOCKET
             self.hub = UnixCanHub(can_path, bitrate=spec.can_bitrate).start()

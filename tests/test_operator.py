@@ -62,6 +62,24 @@ def test_same_seed_same_motion_in_any_query_order():
     assert any(not np.allclose(a.joints_rad, other.sample(t).joints_rad) for a, t in zip(forward, times))
 
 
+def test_planning_ahead_plans_the_next_cycle_while_this_one_plays_and_moves_the_same():
+    ahead = SyntheticOperator(seed=5, duration_scale=0.3, plan_ahead=True)
+    plain = SyntheticOperator(seed=5, duration_scale=0.3)
+    ahead.sample(0.5)  # in the one planned cycle: the planner starts on the next
+    assert ahead.planner is not None
+    ahead.planner.join(30)
+    assert ahead.planned_cycles == 2
+    ahead.sample(0.6)  # the cycle played is no longer the last planned: nothing more is planned
+    assert ahead.planner.ident is not None and not ahead.planner.is_alive() and ahead.planned_cycles == 2
+    end = plain.episode_schedule(3).stop_s
+    for t in np.linspace(0.0, end, 500):
+        a, b = ahead.sample(float(t)), plain.sample(float(t))
+        assert np.array_equal(a.joints_rad, b.joints_rad) and (a.gripper, a.right_button) == (b.gripper, b.right_button)
+    if ahead.planner is not None:
+        ahead.planner.join(30)
+    assert [ahead.episode_schedule(k) for k in range(4)] == [plain.episode_schedule(k) for k in range(4)]
+
+
 def test_styles_cycle_and_episodes_have_realistic_lengths_and_gaps():
     operator = SyntheticOperator(seed=0, idle_s=3.0)
     previous_stop = None
