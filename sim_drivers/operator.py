@@ -24,6 +24,7 @@ import contextlib
 import os
 import threading
 from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -208,7 +209,10 @@ class SyntheticOperator:
     (0.3 gives ~4 s episodes for tests); the joint speed limit still applies, so very small scales
     are stretched back where a move would be too fast. With `plan_ahead`, sampling the last planned
     cycle plans the next one on a thread of its own (the simulated rig's leader stream samples it);
-    the motion is the same either way.
+    the motion is the same either way. Each inverse-kinematics solve of a plan (about 1 ms) holds
+    `step_lock`: the simulated rig passes its cameras' render lock, so planning never shares the
+    interpreter with a render (interleaved, the two took turns on the lock each millisecond and a
+    frame came 30 ms late).
     """
 
     def __init__(
@@ -225,6 +229,7 @@ class SyntheticOperator:
         table_z_m: float = TABLE_Z_M,
         kinematics: PiperKinematics | None = None,
         plan_ahead: bool = False,
+        step_lock: AbstractContextManager | None = None,
     ) -> None:
         styles = tuple(styles)
         if not styles:
@@ -255,6 +260,7 @@ class SyntheticOperator:
                                      np.array([0.0, 1.0, -1.0, 0.0, 0.8, 0.0]))
         self._check_limits(self.home_q, "home")
         self.plan_ahead = bool(plan_ahead)
+        self._step_lock = step_lock if step_lock is not None else contextlib.nullcontext()
         self._cycles: list[_Cycle] = []
         self._cycle_begins: list[float] = []
         self._lock = threading.Lock()  # the planned cycles
@@ -410,7 +416,8 @@ class SyntheticOperator:
 
     def _pose(self, xyz: np.ndarray, pitch: float, wrist: tuple[float, float], seed_q: np.ndarray,
               what: str) -> np.ndarray:
-        q = self._ik.solve(np.asarray(xyz, dtype=np.float64), pitch, wrist[0], wrist[1], seed_q)
+        with self._step_lock:
+            q = self._ik.solve(np.asarray(xyz, dtype=np.float64), pitch, wrist[0], wrist[1], seed_q)
         self._check_limits(q, what)
         return q
 

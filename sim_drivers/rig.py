@@ -113,8 +113,9 @@ class SimulatedRig:
         self._lock.acquire()  # before anything is touched: the directory may be another rig's
         try:
             pub.remove_publication(self.runtime_dir)  # the lock is ours: any publication is stale
+            render_lock = threading.Lock()  # the cameras render one at a time; the operator plans between
             self.operator = SyntheticOperator(styles=spec.operator.styles, seed=spec.operator.seed,
-                                              idle_s=spec.operator.idle_s, plan_ahead=True)
+                                              idle_s=spec.operator.idle_s, plan_ahead=True, step_lock=render_lock)
             ensure_registered()
             can_path = self.runtime_dir / pub.CAN_SOCKET
             self.hub = UnixCanHub(can_path, bitrate=spec.can_bitrate).start()
@@ -125,7 +126,6 @@ class SimulatedRig:
             self.leader.start()
             self._link_leader()
             epoch = time.monotonic() + 0.05
-            render_lock = threading.Lock()
             for cam in spec.cameras:
                 feed = CameraFeed(cam.name, cam.view, self.follower.pose, self.scene,
                                   shared_memory_name=pub.shared_memory_name(self.runtime_dir, cam.name),

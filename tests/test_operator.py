@@ -80,6 +80,30 @@ def test_planning_ahead_plans_the_next_cycle_while_this_one_plays_and_moves_the_
     assert [ahead.episode_schedule(k) for k in range(4)] == [plain.episode_schedule(k) for k in range(4)]
 
 
+def test_every_inverse_kinematics_solve_of_a_plan_holds_the_step_lock():
+    """The simulated rig passes its cameras' render lock: planning and rendering never interleave."""
+    import threading
+
+    class Watched:
+        def __init__(self):
+            self.lock, self.entries = threading.Lock(), 0
+
+        def __enter__(self):
+            assert self.lock.acquire(blocking=False), "a solve while the lock is held"
+            self.entries += 1
+
+        def __exit__(self, *exc):
+            self.lock.release()
+
+    watched = Watched()
+    plain = SyntheticOperator(seed=4)
+    operator = SyntheticOperator(seed=4, step_lock=watched)
+    before = watched.entries
+    window = operator.episode_schedule(2)  # plans three cycles
+    assert watched.entries - before >= 3 * 4 and not watched.lock.locked()
+    assert window == plain.episode_schedule(2)
+
+
 def test_styles_cycle_and_episodes_have_realistic_lengths_and_gaps():
     operator = SyntheticOperator(seed=0, idle_s=3.0)
     previous_stop = None
