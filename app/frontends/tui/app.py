@@ -108,7 +108,7 @@ def freeze_heap() -> None:
 
 def _lower_priority() -> None:
     with contextlib.suppress(OSError):
-        os.nice(5)  # below the screen's threads, whose policy it inherits (where SCHED_IDLE was refused)
+        os.nice(5)  # below the screen's threads, whose niceness it inherits
 
 
 # ------------------------------------------------------------------ dialogs
@@ -760,7 +760,7 @@ def run_tui(*, socket_path: Path, attach: bool, config=None, config_path: Path |
     client = DaemonClient(socket_path, rate_hz=1.0 / SNAPSHOT_INTERVAL_S).start()  # what the screen draws
     try:
         with terminal_kept_for_textual(log_path):
-            # The driver lowers this process's threads to UI_NICENESS, all but the one reading keys.
+            # The driver lowers this process's threads by UI_NICENESS, all but the one reading keys.
             app = TeleopApp(client, daemon=daemon, detach_on_quit=attach, driver_class=OperatorTerminalDriver,
                             freeze_heap_when_drawn=True)
             app.run()
