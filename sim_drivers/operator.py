@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import bisect
 import contextlib
-import os
 import threading
 from collections.abc import Callable, Sequence
 from contextlib import AbstractContextManager
@@ -338,10 +337,11 @@ class SyntheticOperator:
     def _start_planner(self, count: int) -> None:
         """Plans the next cycle on a thread of its own while this one plays: planning is 6-20 ms of
         inverse kinematics, which the caller (the simulated leader's stream) would otherwise spend
-        between two samples at every cycle boundary."""
+        between two samples at every cycle boundary. The thread keeps the caller's scheduling (a
+        SCHED_FIFO device thread's in the sim-rig): an ordinary thread can be preempted while it holds
+        the interpreter lock, and every device thread of the process then waits for it (the follower's
+        feedback stream stalled 260-380 ms that way on a loaded machine)."""
         def plan() -> None:
-            with contextlib.suppress(OSError):  # the caller may be a SCHED_FIFO device thread
-                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
             self._plan_until(lambda: len(self._cycles) > count)
 
         thread = threading.Thread(target=plan, name="operator-planner", daemon=True)
