@@ -341,15 +341,12 @@ class SyntheticOperator:
         SCHED_FIFO device thread's in the sim-rig): an ordinary thread can be preempted while it holds
         the interpreter lock, and every device thread of the process then waits for it (the follower's
         feedback stream stalled 260-380 ms that way on a loaded machine)."""
-        def plan() -> None:
-            self._plan_until(lambda: len(self._cycles) > count)
-
-        thread = threading.Thread(target=plan, name="operator-planner", daemon=True)
         with self._lock:
             if self.planner is not None and self.planner.is_alive():
                 return
-            self.planner = thread
-        thread.start()
+            planner = self.planner = threading.Thread(target=self._plan_until, args=(lambda: len(self._cycles) > count,),
+                                                      name="operator-planner", daemon=True)
+        planner.start()
 
     def _plan_until(self, done: Callable[[], bool]) -> None:
         """Plans cycles until ``done()`` (checked under the cycles' lock), one planner at a time; the

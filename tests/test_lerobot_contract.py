@@ -6,8 +6,8 @@ from __future__ import annotations
 import inspect
 import queue
 import threading
-from pathlib import Path
 from importlib.metadata import version
+from pathlib import Path
 
 import numpy as np
 import pytest
