@@ -73,11 +73,11 @@ def _check_killing_the_tui(tmp_path, daemons: list[int]) -> None:
             while app.phase != "running" or client.snapshot is None:
                 await pilot.pause(0.05)
             assert client.hello["pid"] == daemon_pid and client.hello["launched_by"] == "tui"
-            await pilot.pause(0.3)
-            rows = app.main_screen.query_one("#episodes").rows
-            assert sum(r.state == "saved" for r in rows) >= 1 and rows[-1].state == "recording"
-            while client.snapshot.state != "recording":
+            # Between two episodes the operator pauses: wait for the next one, then for the screen to show it.
+            table = app.main_screen.query_one("#episodes")
+            while client.snapshot.state != "recording" or not table.rows or table.rows[-1].state != "recording":
                 await pilot.pause(0.05)
+            assert sum(r.state == "saved" for r in table.rows) >= 1
             await pilot.press("q")
             while not isinstance(app.screen, QuitDialog):
                 await pilot.pause(0.05)

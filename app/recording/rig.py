@@ -167,17 +167,19 @@ class Rig:
         except BaseException:
             self.disconnect()
             raise
-        # The synthetic operator's day starts once every device is up, so a slow connect
-        # (a loaded machine) does not eat into its first demonstration.
+        self.is_connected = True
+
+    def start_operator_day(self) -> None:
+        """The synthetic operator (simulated rig only) starts its day of demonstrations now.
+
+        Called by the session once its control loop runs: a start press made while the recording
+        process is still starting up (a slow connect, the loop's one full garbage collection, which
+        holds the interpreter and so the leader's poll) would be missed, and every later press would
+        then toggle the opposite way from the operator's plan."""
         if self.sim is not None:
             self.sim.clock_start = time.monotonic()
         if self.sim_rig is not None:
-            try:
-                self.sim_rig.restart_operator()
-            except BaseException:
-                self.disconnect()
-                raise
-        self.is_connected = True
+            self.sim_rig.restart_operator()
 
     def disconnect(self) -> None:
         for camera in self.cameras.values():

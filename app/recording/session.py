@@ -202,6 +202,7 @@ class Session:
         # again; numpy arrays, the bulk of an episode's buffers, are not tracked by the collector at all.
         gc.collect()
         gc.freeze()
+        self.rig.start_operator_day()
         self._stop.clear()
         self._thread = threading.Thread(target=self._loop, name="control-tick", daemon=True)
         self._thread.start()
