@@ -382,3 +382,24 @@ def test_metadata_files_are_compacted_and_a_crash_mid_compaction_is_repaired(tmp
     assert load(root).num_episodes == 5
     assert record(writer, 6).episode_index == 5
     assert list(load(root).meta.episodes["length"]) == [6] * 6
+
+
+def test_video_frames_are_counted_in_a_window_of_a_file_and_in_a_whole_file(tmp_path):
+    """A whole-file window is counted from the file's index, part of a file packet by packet: the same
+    frames either way."""
+    import av
+
+    path = tmp_path / "v.mp4"
+    with av.open(str(path), "w") as out:
+        stream = out.add_stream("h264", FPS, options={"g": "1"})
+        stream.width, stream.height, stream.pix_fmt = W, H, "yuv420p"
+        for i in range(30):
+            frame = av.VideoFrame.from_ndarray(np.full((H, W, 3), 8 * i, np.uint8), format="rgb24")
+            frame.pts = i
+            out.mux(stream.encode(frame))
+        out.mux(stream.encode())
+    assert count_video_frames(path, 0.0, 1.0, FPS) == 30
+    assert count_video_frames(path, 0.0, 0.5, FPS) == 15
+    assert count_video_frames(path, 0.5, 1.0, FPS) == 15
+    assert count_video_frames(path, 0.2, 0.9, FPS) == 21
+    assert count_video_frames(path, 0.0, 1.2, FPS) == 30  # a window longer than the file: its frames
