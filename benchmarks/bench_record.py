@@ -108,6 +108,7 @@ PLACEMENT_TITLES = {"own": "sim-rig process", "in-process": "sims in-process"}
 RUNS = tuple(f"{base}@{placement}" for placement in PLACEMENTS for base in BASE_RUNS)
 GOP_SUFFIX = "@gop"
 ENCODER_THREAD = "video encoder "  # app.datasets.lerobot_api.ENCODER_THREAD_PREFIX, without importing the app here
+STATUS_POLL_S = 0.1  # how often an episode's save and copy are polled for
 TARGET_REMUX_COPY_S = 1.0  # save pressed -> standardized copy done, by remux, for any episode length
 
 
@@ -795,15 +796,17 @@ def run_isr_teleop(args, workdir: Path, results: list[dict]) -> None:
             t_save = time.monotonic()
             cpu = rig.cpu_meter()
             rig.command("save")
+            # Polled at 10 Hz: each status reply costs the daemon interpreter time, so faster polling
+            # would slow down the save it measures; the figures come from the daemon's own clock.
             episode = _wait(lambda: (lambda e: e if e["state"] not in ("recording", "saving") else None)(
-                rig.status()["episodes"][count]), args.copy_timeout, "the save")
+                rig.status()["episodes"][count]), args.copy_timeout, "the save", interval=STATUS_POLL_S)
             if episode["state"] == "aborted":
                 raise EpisodeAborted(f"aborted at the save: {episode['message']}")
             if episode["state"] != "saved":
                 raise RuntimeError(f"episode not saved ({episode['state']}): {episode['message']}")
             t_ready = time.monotonic()
             episode = _wait(lambda: (lambda e: e if e["isr_frames"] is not None else None)(
-                rig.status()["episodes"][count]), args.copy_timeout, "the standardized copy")
+                rig.status()["episodes"][count]), args.copy_timeout, "the standardized copy", interval=STATUS_POLL_S)
             t_copy = time.monotonic()
             cpu_save = cpu.stop()
             timing = rig.timing(episode["episode_index"]) or {}
@@ -817,7 +820,7 @@ def run_isr_teleop(args, workdir: Path, results: list[dict]) -> None:
                                                (timing.get("late_ticks") or {}).get("over_10ms_at") or []),
                 save_to_ready_s=timing.get("save_latency_s"),
                 save_to_ready_observed_s=t_ready - t_save,
-                copy_done_s=t_copy - t_save,
+                copy_done_s=episode.get("copy_latency_s") or t_copy - t_save,
                 isr_kept=episode["isr_frames"], isr_total=episode["frames"],
                 episode_index=episode["episode_index"], process_cpu=cpu_rec, gop=rig.gop,
                 copy_video=rig.copy_video_method(episode["episode_index"]),

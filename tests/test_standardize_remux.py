@@ -202,6 +202,46 @@ def test_re_encoding_can_be_asked_for(tmp_path):
         standardize_episode(raw, tmp_path / "other", 0, every_nth_selector(3), video="copy")
 
 
+def test_frames_decoded_on_the_way_are_the_copys_frames_at_those_positions(remuxed, tmp_path):
+    raw, _, _ = remuxed
+    info, row = read_info(raw), episode_row(raw, 0)
+    key = CAMERAS[1]
+    keep, dst, decoded = np.arange(0, LENGTH, 3), tmp_path / "copy.mp4", []
+    copy_frame_packets(video_file_path(raw, info, row, key), *video_window(row, key), FPS, keep, dst,
+                       window_frames=LENGTH, decode=[0, 4, 9], on_frame=decoded.append)
+    copied = list(iter_video_frames(dst, 0.0, len(keep) / FPS, FPS))
+    assert len(decoded) == 3
+    assert all(np.array_equal(frame, copied[j]) for frame, j in zip(decoded, (0, 4, 9)))
+    with pytest.raises(ValueError, match="decode needs on_frame"):
+        copy_frame_packets(video_file_path(raw, info, row, key), *video_window(row, key), FPS, keep,
+                           tmp_path / "other.mp4", window_frames=LENGTH, decode=[0])
+
+
+def test_a_remuxed_episodes_image_stats_are_those_of_lerobots_sample_of_the_copys_frames(tmp_path):
+    from app.datasets import lerobot_api
+    from app.datasets.video import decode_frames_at
+
+    raw, isr = tmp_path / "raw", tmp_path / "isr"
+    writer = EpisodeDatasetWriter(raw, fps=FPS, features=build_features(("front", "wrist"), H, W), gop=1,
+                                  preset="ultrafast", crf=23)
+    writer.open()
+    for i in range(300):
+        writer.add_frame(make_frame(i, 0))
+    writer.save()
+    [result] = complete_pending(raw, isr, every_nth_selector(2))
+    kept = result.kept
+    sample = lerobot_api.stats_sample_positions(kept)
+    assert result.info["video"] == "remux" and 100 <= len(sample) < kept  # a sample, not every frame
+    rows = committed_episodes(isr)
+    stored = stats_of_episodes(isr, rows)[0]
+    for key in CAMERAS:
+        path = video_file_path(isr, read_info(isr), rows[0], key)
+        expected = lerobot_api.image_stats(decode_frames_at(path, sample), kept)
+        for name in ("mean", "std", "min", "max"):
+            np.testing.assert_allclose(stored[key][name].reshape(-1), expected[name] / 255, rtol=1e-5, err_msg=name)
+        assert stored[key]["count"].tolist() == expected["count"].tolist() == [kept * H * W]
+
+
 # ── the checks at the copy ─────────────────────────────────────────────────────────────
 
 

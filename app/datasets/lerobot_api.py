@@ -18,6 +18,7 @@ import logging
 import re
 import shutil
 import tempfile
+import uuid
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -248,7 +249,10 @@ def append_only_metadata(repo_id: str, root: Path, newest_episode_rows):
                             f"{self.root}: info.json counts {self.total_episodes} episodes but the newest "
                             f"metadata file ends at episode {last}; run repair_dataset() first"
                         )
-                    self.episodes = datasets.Dataset(datasets.table.InMemoryTable(table))
+                    # A fingerprint of our own: datasets would otherwise hash the whole table (tens of ms
+                    # per open, in the recording process too); nothing caches transforms of this table.
+                    self.episodes = datasets.Dataset(datasets.table.InMemoryTable(table),
+                                                     fingerprint=f"isr-teleop-meta-{uuid.uuid4().hex}")
 
         _APPEND_ONLY_METADATA = AppendOnlyMetadata
     cls = type("AppendOnlyMetadataFor", (_APPEND_ONLY_METADATA,),
@@ -281,8 +285,11 @@ class EncodedVideoFiles:
         return self._dirs[video_key] / f"{video_key}.mp4"
 
     def set_stats(self, video_key: str, stats: dict | None) -> None:
-        """The video's stats in the form lerobot's encoder reports them (see :func:`image_stats`)."""
+        """The video's stats in the form lerobot's encoder reports them (see :class:`ImageStats`)."""
         self._stats[video_key] = stats
+
+    def has_stats(self, video_key: str) -> bool:
+        return video_key in self._stats
 
     def start_episode(self, video_keys, temp_dir, depth_video_keys=None) -> None:
         if sorted(video_keys) != sorted(self._dirs):
@@ -306,50 +313,67 @@ class EncodedVideoFiles:
         self.cancel_episode()  # after a save lerobot has moved the files and removed the dirs
 
 
-def image_stats(frames: Iterable[np.ndarray], frames_in_video: int) -> dict | None:
+class ImageStats:
     """Per-channel stats of RGB frames (H x W x C uint8) in the form lerobot's streaming encoder reports
-    them for a video: each frame downsampled by lerobot's rule, min / max / mean / std / count and
-    lerobot's default quantiles, in pixel units.
+    them for a video, accumulated a frame at a time: each frame downsampled by lerobot's rule, then
+    min / max / mean / std / count and lerobot's default quantiles, in pixel units.
 
     Computed from exact per-channel histograms of the 256 pixel values rather than lerobot's running
     5000-bin histograms, which cost about 2 ms a frame (the same figures to within a bin; the contract
-    test compares them). `frames` may be a sample of the video's `frames_in_video` frames: the count is
-    that of all of them, so aggregation weighs the episode by its length as it does an encoded one.
-    None under 2 frames, as lerobot's encoder.
+    test compares them). The frames added may be a sample of the video's: :meth:`result` takes the
+    count of all of them, so aggregation weighs the episode by its length as it does an encoded one.
     """
-    downsample = lerobot_name("lerobot.datasets.compute_stats", "auto_downsample_height_width")
-    quantiles = lerobot_name("lerobot.datasets.compute_stats", "DEFAULT_QUANTILES")
-    histograms = None
-    pixels_per_frame = sampled = 0
-    for frame in frames:
-        small = downsample(np.asarray(frame, dtype=np.uint8).transpose(2, 0, 1))
-        if histograms is None:
-            histograms = np.zeros((small.shape[0], 256), dtype=np.int64)
+
+    def __init__(self):
+        self._downsample = lerobot_name("lerobot.datasets.compute_stats", "auto_downsample_height_width")
+        self._histograms: np.ndarray | None = None
+        self._pixels_per_frame = 0
+        self.frames_added = 0
+
+    def add(self, frame: np.ndarray) -> None:
+        small = self._downsample(np.asarray(frame, dtype=np.uint8).transpose(2, 0, 1))
+        if self._histograms is None:
+            self._histograms = np.zeros((small.shape[0], 256), dtype=np.int64)
         for channel, plane in enumerate(small):
-            histograms[channel] += np.bincount(plane.ravel(), minlength=256)
-        pixels_per_frame = small.shape[1] * small.shape[2]
-        sampled += 1
-    if histograms is None or sampled < 2 or frames_in_video < 2:
-        return None
-    values = np.arange(256, dtype=np.float64)
-    counts = histograms.sum(axis=1).astype(np.float64)
-    mean = histograms @ values / counts
-    variance = histograms @ values**2 / counts - mean**2
-    cumulative = np.cumsum(histograms, axis=1)
-    present = histograms > 0
-    # The dtypes lerobot's tracker gives (float32 moments of float32 pixels), so every episode's stats
-    # columns in meta/episodes have the same types, remuxed or encoded.
-    stats = {
-        "min": np.argmax(present, axis=1).astype(np.float32),
-        "max": (255 - np.argmax(present[:, ::-1], axis=1)).astype(np.float32),
-        "mean": mean.astype(np.float32),
-        "std": np.sqrt(np.maximum(variance, 0.0)).astype(np.float32),
-        "count": np.array([pixels_per_frame * frames_in_video]),
-    }
-    for q in quantiles:
-        # The smallest pixel value with at least q of the pixels at or below it.
-        stats[f"q{int(q * 100):02d}"] = np.array([float(np.searchsorted(c, q * n)) for c, n in zip(cumulative, counts)])
-    return stats
+            self._histograms[channel] += np.bincount(plane.ravel(), minlength=256)
+        self._pixels_per_frame = small.shape[1] * small.shape[2]
+        self.frames_added += 1
+
+    def result(self, frames_in_video: int) -> dict | None:
+        """The stats of the frames added, counted as `frames_in_video` frames; None under 2 frames,
+        as lerobot's encoder."""
+        histograms = self._histograms
+        if histograms is None or self.frames_added < 2 or frames_in_video < 2:
+            return None
+        quantiles = lerobot_name("lerobot.datasets.compute_stats", "DEFAULT_QUANTILES")
+        values = np.arange(256, dtype=np.float64)
+        counts = histograms.sum(axis=1).astype(np.float64)
+        mean = histograms @ values / counts
+        variance = histograms @ values**2 / counts - mean**2
+        cumulative = np.cumsum(histograms, axis=1)
+        present = histograms > 0
+        # The dtypes lerobot's tracker gives (float32 moments of float32 pixels), so every episode's stats
+        # columns in meta/episodes have the same types, remuxed or encoded.
+        stats = {
+            "min": np.argmax(present, axis=1).astype(np.float32),
+            "max": (255 - np.argmax(present[:, ::-1], axis=1)).astype(np.float32),
+            "mean": mean.astype(np.float32),
+            "std": np.sqrt(np.maximum(variance, 0.0)).astype(np.float32),
+            "count": np.array([self._pixels_per_frame * frames_in_video]),
+        }
+        for q in quantiles:
+            # The smallest pixel value with at least q of the pixels at or below it.
+            stats[f"q{int(q * 100):02d}"] = np.array([float(np.searchsorted(c, q * n))
+                                                      for c, n in zip(cumulative, counts)])
+        return stats
+
+
+def image_stats(frames: Iterable[np.ndarray], frames_in_video: int) -> dict | None:
+    """:class:`ImageStats` of `frames` (a sample of the video's `frames_in_video` frames)."""
+    stats = ImageStats()
+    for frame in frames:
+        stats.add(frame)
+    return stats.result(frames_in_video)
 
 
 def stats_sample_positions(frames: int) -> list[int]:

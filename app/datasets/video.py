@@ -7,7 +7,7 @@ new timestamps: no decoding, no second lossy generation, pixels identical to the
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Collection, Iterator, Sequence
 from fractions import Fraction
 from pathlib import Path
 
@@ -44,7 +44,8 @@ def _window_packets(container, stream, from_s: float, to_s: float, fps: float) -
 
 
 def copy_frame_packets(src: Path, from_s: float, to_s: float, fps: int, keep: np.ndarray, dst: Path, *,
-                       window_frames: int) -> int:
+                       window_frames: int, decode: Collection[int] = (),
+                       on_frame: Callable[[np.ndarray], None] | None = None) -> int:
     """Write frames `keep` (sorted positions in the window [from_s, to_s) of the video `src`) to the new
     video `dst`, each frame's compressed packet copied byte for byte, kept frame j at j / fps.
 
@@ -52,8 +53,15 @@ def copy_frame_packets(src: Path, from_s: float, to_s: float, fps: int, keep: np
     decoders read it as they read the source. Returns the number of packets written. Raises
     NotAllIntraError when a frame of the window is not a keyframe (nothing usable is left at `dst`),
     DatasetIntegrityError when the window holds other than `window_frames` frames.
+
+    `decode`: frames of the copy (positions j, not source positions) decoded from their packets on
+    the way, each passed to `on_frame` as RGB (H x W x 3 uint8), in order: the copy's image stats
+    without reading the copy back. Intra frames decode on their own, so only those packets are decoded.
     """
     keep = np.asarray(keep, dtype=np.int64)
+    decode = frozenset(int(j) for j in decode)
+    if decode and on_frame is None:
+        raise ValueError("decode needs on_frame")
     time_base = Fraction(1, int(fps))
     written = position = 0
     try:
@@ -70,6 +78,9 @@ def copy_frame_packets(src: Path, from_s: float, to_s: float, fps: int, keep: np
                     raise NotAllIntraError(f"{src.name}: frame {position} of the window is stored out of order")
                 previous_pts = packet.pts
                 if written < len(keep) and keep[written] == position:
+                    if written in decode:
+                        for frame in stream.decode(packet):
+                            on_frame(frame.to_ndarray(format="rgb24"))
                     packet.stream = copy
                     packet.time_base = time_base
                     packet.pts = packet.dts = written
@@ -77,6 +88,9 @@ def copy_frame_packets(src: Path, from_s: float, to_s: float, fps: int, keep: np
                     out.mux(packet)
                     written += 1
                 position += 1
+            if decode:
+                for frame in stream.decode(None):  # a decoder that holds frames back gives them now
+                    on_frame(frame.to_ndarray(format="rgb24"))
     except BaseException:
         dst.unlink(missing_ok=True)
         raise

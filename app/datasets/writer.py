@@ -212,6 +212,14 @@ class EpisodeDatasetWriter:
             raise RuntimeError("no session taking encoded videos: open(encoded_videos=...) first")
         return files.path(key)
 
+    def set_encoded_video_stats(self, key: str, stats: dict | None) -> None:
+        """The image stats of the open episode's encoded video of camera `key` (see
+        lerobot_api.ImageStats), when the caller has them: save() then decodes nothing of that video."""
+        files = self._ds.encoded_videos if self._ds is not None else None
+        if files is None:
+            raise RuntimeError("no session taking encoded videos: open(encoded_videos=...) first")
+        files.set_stats(key, stats)
+
     def _check_compatible(self, info: dict) -> None:
         problems = describe_mismatch(info, fps=self.fps, features=self.features, robot_type=self.robot_type)
         if problems:
@@ -325,9 +333,9 @@ class EpisodeDatasetWriter:
         )
 
     def _check_encoded_videos(self, files: lerobot_api.EncodedVideoFiles, index: int, length: int) -> None:
-        """Each camera's file is there with one frame per row; its stats from a sample of its frames
-        (lerobot's image-stats sampling rule: ~100 frames for an episode of a few hundred). The
-        cameras' samples are decoded at once, one thread each (PyAV decodes without the GIL)."""
+        """Each camera's file is there with one frame per row; its stats, unless given, from a sample of
+        its frames (lerobot's image-stats sampling rule: ~100 frames for an episode of a few hundred).
+        The cameras' samples are decoded at once, one thread each (PyAV decodes without the GIL)."""
         paths = {}
         for key in files.video_keys:
             path = files.path(key)
@@ -337,7 +345,10 @@ class EpisodeDatasetWriter:
             if frames != length:
                 raise DatasetIntegrityError(f"episode {index} of {self.root} was not saved: the encoded {key} video "
                                             f"holds {frames} frames, the episode has {length} rows")
-            paths[key] = path
+            if not files.has_stats(key):
+                paths[key] = path
+        if not paths:
+            return
         sample = lerobot_api.stats_sample_positions(length)
 
         def stats_of(path: Path) -> dict | None:

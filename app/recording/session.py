@@ -59,6 +59,8 @@ class EpisodeRecord:
     isr_frames: int | None = None
     message: str = ""
     save_latency_s: float | None = None
+    copy_latency_s: float | None = None  # save pressed -> standardized copy committed
+    save_requested_at: float | None = None  # time.monotonic() of the save
     timing: dict | None = None
 
     def view(self) -> EpisodeView:
@@ -531,7 +533,9 @@ class Session:
         timing = self._timing.summary() if self._timing is not None else None
         record.timing = timing
         record.state = EpisodeState.SAVING if save else EpisodeState.DISCARDED
-        if not save:
+        if save:
+            record.save_requested_at = time.monotonic()  # the clock the copy worker reports in
+        else:
             record.message = reason
         self._saves_in_flight += 1
         self.recorder.end(save=save, reason=reason, timing=timing)
@@ -691,9 +695,12 @@ class Session:
             self._episodes_changed = True  # progress, copies done: the pending count may change
         if sync or any(event[0] == "done" for event in events):
             by_index = {r.episode_index: r for r in self.episodes if r.episode_index is not None}
-            for episode_index, kept, _total in self.copier.completed:
-                if episode_index in by_index:
-                    by_index[episode_index].isr_frames = kept
+            for copy in self.copier.completed:
+                record = by_index.get(copy.episode_index)
+                if record is not None:
+                    record.isr_frames = copy.kept
+                    if record.save_requested_at is not None:
+                        record.copy_latency_s = copy.done_at - record.save_requested_at
         while self.copier.errors:
             self._say(f"standardized copy failed: {self.copier.errors.pop(0)}")
 
@@ -722,7 +729,7 @@ class Session:
     @property
     def isr_pending(self) -> int:
         """Saved raw episodes of this run whose standardized copy is not written yet."""
-        done = {e for e, _k, _t in (self.copier.completed if self.copier else [])}
+        done = {c.episode_index for c in (self.copier.completed if self.copier else [])}
         pending = sum(1 for r in self.episodes if r.state == EpisodeState.SAVED and r.episode_index not in done)
         if self.copier is not None and self.copier.busy:
             pending = max(pending, 1)

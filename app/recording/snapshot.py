@@ -106,6 +106,7 @@ class EpisodeView:
     isr_frames: int | None = None
     message: str = ""
     save_latency_s: float | None = None
+    copy_latency_s: float | None = None  # save pressed -> standardized copy committed
 
     @property
     def kept_ratio(self) -> float | None:
@@ -116,8 +117,9 @@ class EpisodeView:
     def to_wire(self) -> dict:
         out = asdict(self)
         out["duration_s"] = round(self.duration_s, 2)
-        if self.save_latency_s is not None:
-            out["save_latency_s"] = round(self.save_latency_s, 3)
+        for key in ("save_latency_s", "copy_latency_s"):
+            if out[key] is not None:
+                out[key] = round(out[key], 3)
         return out
 
     @classmethod

@@ -21,11 +21,13 @@ import logging
 import os
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from app.datasets import lerobot_api
 from app.datasets.errors import DatasetError, DatasetIntegrityError
 from app.datasets.features import SOURCE_FRAME_INDEX_KEY, depth_keys, isr_features, user_features
 from app.datasets.layout import committed_episodes, read_info
@@ -174,24 +176,37 @@ def _scalar_frame(episode: EpisodeData, i: int, scalar_keys: list[str], features
 
 
 def _copy_packets(episode: EpisodeData, indices: np.ndarray, writer: EpisodeDatasetWriter, progress) -> SavedEpisode:
-    """The kept frames' compressed packets copied into the writer's video files; NotAllIntraError
-    (before anything is committed) when a raw frame is not a keyframe."""
-    for n, key in enumerate(episode.video_keys):
+    """The kept frames' compressed packets copied into the writer's video files, each camera in a
+    thread of its own while the rows are added (PyAV reads, writes and decodes without the GIL); each
+    camera's image stats from lerobot's sample of the kept frames, decoded from their packets on the
+    way. NotAllIntraError (before anything is committed) when a raw frame is not a keyframe."""
+    sample = lerobot_api.stats_sample_positions(len(indices))
+
+    def copy_camera(key: str) -> tuple[int, dict | None]:
         path, from_s, to_s = episode.video_files[key]
-        try:
-            written = copy_frame_packets(path, from_s, to_s, episode.fps, indices, writer.encoded_video_path(key),
-                                         window_frames=episode.length)
-        except NotAllIntraError as exc:
-            raise NotAllIntraError(f"{key}: {exc}") from None
-        if written != len(indices):
-            raise DatasetIntegrityError(f"{key} of episode {episode.episode_index} in {episode.root}: copied "
-                                        f"{written} frames, {len(indices)} are kept")
-        if progress is not None:
-            progress(episode.length * (n + 1) // len(episode.video_keys), episode.length)
+        stats = lerobot_api.ImageStats()
+        written = copy_frame_packets(path, from_s, to_s, episode.fps, indices, writer.encoded_video_path(key),
+                                     window_frames=episode.length, decode=sample, on_frame=stats.add)
+        return written, stats.result(len(indices))
+
     features = user_features(episode.features)
     scalar_keys = [k for k, ft in features.items() if ft["dtype"] != "video"]
-    for i in indices:
-        writer.add_frame(_scalar_frame(episode, int(i), scalar_keys, features))
+    keys = episode.video_keys
+    with ThreadPoolExecutor(max_workers=max(1, len(keys)), thread_name_prefix="packet-copy") as pool:
+        copies = {key: pool.submit(copy_camera, key) for key in keys}
+        for i in indices:
+            writer.add_frame(_scalar_frame(episode, int(i), scalar_keys, features))
+        for n, (key, copied) in enumerate(copies.items()):
+            try:
+                written, stats = copied.result()
+            except NotAllIntraError as exc:
+                raise NotAllIntraError(f"{key}: {exc}") from None
+            if written != len(indices):
+                raise DatasetIntegrityError(f"{key} of episode {episode.episode_index} in {episode.root}: copied "
+                                            f"{written} frames, {len(indices)} are kept")
+            writer.set_encoded_video_stats(key, stats)
+            if progress is not None:
+                progress(episode.length * (n + 1) // len(keys), episode.length)
     return writer.save()
 
 
@@ -339,16 +354,18 @@ def complete_pending(
     on_start: Callable[[int], None] | None = None,
     on_episode: Callable[[StandardizedEpisode], None] | None = None,
     video: str = "auto",
+    prepare: bool = True,
 ) -> list[StandardizedEpisode]:
     """Repair the copy, fix meta/isr.json, then standardize every pending raw episode in order.
 
     `on_start(episode_index)` and `on_episode(result)` report each copy as it begins and ends, for
-    progress displays; the list of results is returned at the end.
+    progress displays; the list of results is returned at the end. `prepare=False` skips the repair
+    and the meta/isr.json check: for a process that has prepared the copy and been its only writer
+    since, with every pass since completed without an error (the copy worker between two episodes).
     """
     raw_dir, isr_dir = Path(raw_dir), Path(isr_dir)
-    if isr_dir.exists():
-        repair_dataset(isr_dir)
-    _fix_isr_meta(raw_dir, isr_dir, selector)
+    if prepare:
+        prepare_copy(raw_dir, isr_dir, selector)
     results = []
     for k in pending_episodes(raw_dir, isr_dir):
         if on_start is not None:

@@ -14,6 +14,7 @@ import os
 import queue
 import signal
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,6 +26,14 @@ log = logging.getLogger(__name__)
 
 _SYNC = "sync"
 _STOP = "stop"
+
+
+@dataclass(frozen=True)
+class CompletedCopy:
+    episode_index: int
+    kept: int
+    total: int
+    done_at: float  # time.monotonic() when the copy was committed
 
 
 @dataclass
@@ -53,6 +62,7 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
     selector = isr_selector(isr, gripper_max_m=gripper_max_m)
     writer_kwargs = {"encoder_threads": encoder_threads, "crf": crf, "preset": preset}
     parent = os.getppid()
+    prepared = False  # the copy repaired and meta/isr.json checked, by this process, with no error since
     while True:
         try:
             msg = requests.get(timeout=1.0)
@@ -83,11 +93,15 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
                 events.put(("progress", current[0], done, total))
 
             def finished(result) -> None:
-                events.put(("done", result.episode_index, result.kept, result.total))
+                # CLOCK_MONOTONIC is the machine's, so the recording process can compare it with its own
+                events.put(("done", result.episode_index, result.kept, result.total, time.monotonic()))
 
             complete_pending(Path(raw_dir), Path(isr_dir), selector, vcodec=vcodec, progress=progress,
-                             writer_kwargs=writer_kwargs, on_start=started, on_episode=finished)
+                             writer_kwargs=writer_kwargs, on_start=started, on_episode=finished,
+                             prepare=not prepared)
+            prepared = True
         except Exception as exc:  # noqa: BLE001 - reported to the session
+            prepared = False
             events.put(("error", None, f"{type(exc).__name__}: {exc}"))
         events.put(("idle",))
         if stop_after:
@@ -119,7 +133,7 @@ class StandardizedCopyWorker:
         self._lock = threading.Lock()
         self.progress: CopyProgress | None = None
         self.errors: list[str] = []
-        self.completed: list[tuple[int, int, int]] = []  # (episode, kept, total)
+        self.completed: list[CompletedCopy] = []
         self._outstanding = 0  # sync requests not yet answered by an "idle" event
 
     def start(self) -> None:
@@ -146,7 +160,7 @@ class StandardizedCopyWorker:
                 if kind == "progress":
                     self.progress = CopyProgress(event[1], event[2], event[3])
                 elif kind == "done":
-                    self.completed.append((event[1], event[2], event[3]))
+                    self.completed.append(CompletedCopy(event[1], event[2], event[3], event[4]))
                     self.progress = None
                 elif kind == "error":
                     self.errors.append(event[2])
