@@ -267,6 +267,50 @@ def test_a_gop_2_window_is_refused_packet_by_packet(tmp_path):
     assert not (tmp_path / "c.mp4").exists()
 
 
+def test_an_episodes_own_all_intra_file_is_copied_by_seeking_to_the_kept_frames(remuxed, tmp_path, monkeypatch):
+    """The file's index vouches for the window (every frame a keyframe, the frame count), so the
+    packets in between are never read."""
+    import app.datasets.video as video
+
+    raw, _, _ = remuxed
+    info, row = read_info(raw), episode_row(raw, 0)
+    key = CAMERAS[0]
+
+    def read_in_order(*args, **kwargs):
+        raise AssertionError("every packet of the window was read")
+
+    monkeypatch.setattr(video, "_kept_packets_in_order", read_in_order)
+    keep, dst = np.array([0, 1, 7, 20, 29]), tmp_path / "copy.mp4"
+    assert copy_frame_packets(video_file_path(raw, info, row, key), *video_window(row, key), FPS, keep, dst,
+                              window_frames=LENGTH) == len(keep)
+    raw_packets = window_packets(raw, 0, key)
+    with av.open(str(dst)) as container:
+        copied = [bytes(p) for p in container.demux(container.streams.video[0]) if p.size > 0]
+    assert copied == [raw_packets[k] for k in keep]
+
+
+def test_a_window_that_is_part_of_a_file_is_copied_from_its_own_frames(tmp_path):
+    """Datasets of other tools put several episodes in one video file: the kept frames are then found
+    by reading the window's packets in order, and are the window's, not the file's first frames."""
+    src = tmp_path / "two_episodes.mp4"
+    with av.open(str(src), "w") as out:
+        stream = out.add_stream("h264", FPS, options={"g": "1"})
+        stream.width, stream.height, stream.pix_fmt = W, H, "yuv420p"
+        for i in range(2 * LENGTH):
+            frame = av.VideoFrame.from_ndarray(image(i, 0), format="rgb24")
+            frame.pts = i
+            out.mux(stream.encode(frame))
+        out.mux(stream.encode())
+    keep = np.array([0, 5, 29])
+    dst = tmp_path / "copy.mp4"
+    assert copy_frame_packets(src, 1.0, 2.0, FPS, keep, dst, window_frames=LENGTH) == 3
+    with av.open(str(src)) as container:
+        packets = [bytes(p) for p in container.demux(container.streams.video[0]) if p.size > 0]
+    with av.open(str(dst)) as container:
+        copied = [bytes(p) for p in container.demux(container.streams.video[0]) if p.size > 0]
+    assert copied == [packets[LENGTH + k] for k in keep]
+
+
 def test_the_writer_refuses_an_encoded_video_with_a_frame_missing_and_keeps_the_dataset(remuxed, tmp_path):
     raw, _, _ = remuxed
     info, row = read_info(raw), episode_row(raw, 0)

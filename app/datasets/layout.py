@@ -17,6 +17,7 @@ import pyarrow.parquet as pq
 
 from app.datasets.errors import DatasetIntegrityError
 from app.datasets.features import user_features
+from app.datasets.video import whole_file_frames
 
 INFO_PATH = "meta/info.json"
 # Last info.json known to match a verified episode; lerobot rewrites info.json in place
@@ -108,20 +109,6 @@ def video_window(row: dict, key: str) -> tuple[float, float]:
     return float(row[f"videos/{key}/from_timestamp"]), float(row[f"videos/{key}/to_timestamp"])
 
 
-def _frames_when_the_window_is_the_file(stream, from_s: float, to_s: float, fps: float) -> int | None:
-    """The frame count of the file's own index (an MP4's sample table) when the window [from_s, to_s)
-    spans the whole file at `fps` (every frame then lies in it); None when only the packets can tell."""
-    frames, start, duration = stream.frames, stream.start_time, stream.duration
-    if not frames or start is None or not duration:
-        return None
-    half = 0.5 / fps
-    seconds_per_tick = float(stream.time_base)
-    first_s, end_s = start * seconds_per_tick, (start + duration) * seconds_per_tick
-    if abs(first_s - from_s) < half and abs(end_s - to_s) < half and abs(end_s - first_s - frames / fps) < half:
-        return int(frames)
-    return None
-
-
 def count_video_frames(path: Path, from_s: float, to_s: float, fps: float) -> int:
     """Frames of `path` whose presentation time lies in [from_s, to_s).
 
@@ -134,7 +121,7 @@ def count_video_frames(path: Path, from_s: float, to_s: float, fps: float) -> in
     count = 0
     with av.open(str(path)) as container:
         stream = container.streams.video[0]
-        whole_file = _frames_when_the_window_is_the_file(stream, from_s, to_s, fps)
+        whole_file = whole_file_frames(stream, from_s, to_s, fps)
         if whole_file is not None:
             return whole_file
         seconds_per_tick = float(stream.time_base)  # Fraction arithmetic per packet would dominate

@@ -15,6 +15,7 @@ import av
 import numpy as np
 
 from app.datasets.errors import DatasetError, DatasetIntegrityError
+from app.datasets.mp4_index import video_track_index
 
 
 class NotAllIntraError(DatasetError):
@@ -43,6 +44,83 @@ def _window_packets(container, stream, from_s: float, to_s: float, fps: float) -
         yield packet
 
 
+def whole_file_frames(stream, from_s: float, to_s: float, fps: float) -> int | None:
+    """The frame count of the file's own index (an MP4's sample table) when the window [from_s, to_s)
+    spans the whole file at a constant `fps` (every frame then lies in it); None when only the packets
+    can tell."""
+    frames, start, duration = stream.frames, stream.start_time, stream.duration
+    if not frames or start is None or not duration:
+        return None
+    half = 0.5 / fps
+    seconds_per_tick = float(stream.time_base)
+    first_s, end_s = start * seconds_per_tick, (start + duration) * seconds_per_tick
+    if abs(first_s - from_s) < half and abs(end_s - to_s) < half and abs(end_s - first_s - frames / fps) < half:
+        return int(frames)
+    return None
+
+
+def _kept_packets_from_the_index(src: Path, container, stream, from_s: float, to_s: float, fps: float,
+                                 keep: np.ndarray, window_frames: int) -> list[av.Packet] | None:
+    """The kept frames' packets, reached by seeking, when the file's index vouches for the window:
+    the window is the whole file, its index counts `window_frames` frames and lists every one as a
+    keyframe (so each frame is one packet at its own time). Each packet is checked to be a keyframe
+    at its frame's time. None when any of that does not hold (the packets are then read in order)."""
+    index = video_track_index(src)
+    if index is None or not index.all_intra or index.samples != window_frames:
+        return None
+    if whole_file_frames(stream, from_s, to_s, fps) != window_frames:
+        return None
+    half = 0.5 / fps
+    seconds_per_tick = float(stream.time_base)
+    packets: list[av.Packet] = []
+    position = -1  # of the packet `demuxed` gave last
+    demuxed = None
+    for wanted in keep.tolist():
+        if demuxed is None or not 0 < wanted - position <= _READ_THROUGH_FRAMES:
+            # The keyframe at or before a quarter frame past the frame's time: the frame itself.
+            container.seek(int((from_s + (wanted + 0.25) / fps) / seconds_per_tick), stream=stream, backward=True)
+            demuxed = (p for p in container.demux(stream) if p.pts is not None and p.size > 0)
+            position = wanted - 1
+        packet = None
+        while position < wanted:
+            packet = next(demuxed, None)
+            if packet is None:
+                return None
+            position += 1
+        t = packet.pts * seconds_per_tick
+        if not packet.is_keyframe or abs(t - (from_s + wanted / fps)) >= half:
+            return None
+        packets.append(packet)
+    return packets
+
+
+# Kept frames at most this far apart are reached by reading on rather than by seeking.
+_READ_THROUGH_FRAMES = 4
+
+
+def _kept_packets_in_order(src: Path, container, stream, from_s: float, to_s: float, fps: float,
+                           keep: np.ndarray, window_frames: int) -> Iterator[av.Packet]:
+    """The kept frames' packets, found by reading every packet of the window in order and checking
+    that each is a keyframe; DatasetIntegrityError at the end when the window holds other than
+    `window_frames` frames."""
+    position = kept = 0
+    previous_pts = None
+    for packet in _window_packets(container, stream, from_s, to_s, fps):
+        if not packet.is_keyframe:
+            raise NotAllIntraError(f"frame {position} of the episode in {src.name} (from {from_s:.3f} s) is not "
+                                   "a keyframe: the video is not all-intra")
+        if previous_pts is not None and packet.pts <= previous_pts:
+            raise NotAllIntraError(f"{src.name}: frame {position} of the window is stored out of order")
+        previous_pts = packet.pts
+        if kept < len(keep) and keep[kept] == position:
+            yield packet
+            kept += 1
+        position += 1
+    if position != window_frames:
+        raise DatasetIntegrityError(f"{src}: the window [{from_s:.3f}, {to_s:.3f}) s holds {position} frames, "
+                                    f"the episode has {window_frames} rows")
+
+
 def copy_frame_packets(src: Path, from_s: float, to_s: float, fps: int, keep: np.ndarray, dst: Path, *,
                        window_frames: int, decode: Collection[int] = (),
                        on_frame: Callable[[np.ndarray], None] | None = None) -> int:
@@ -52,7 +130,9 @@ def copy_frame_packets(src: Path, from_s: float, to_s: float, fps: int, keep: np
     The copy takes the source stream's codec parameters (extradata, size, pixel format, colour), so
     decoders read it as they read the source. Returns the number of packets written. Raises
     NotAllIntraError when a frame of the window is not a keyframe (nothing usable is left at `dst`),
-    DatasetIntegrityError when the window holds other than `window_frames` frames.
+    DatasetIntegrityError when the window holds other than `window_frames` frames. When the window is
+    a whole MP4 whose index lists every frame as a keyframe (each episode's own file, recorded all-intra),
+    only the kept frames' packets are read; otherwise every packet of the window is.
 
     `decode`: frames of the copy (positions j, not source positions) decoded from their packets on
     the way, each passed to `on_frame` as RGB (H x W x 3 uint8), in order: the copy's image stats
@@ -63,41 +143,31 @@ def copy_frame_packets(src: Path, from_s: float, to_s: float, fps: int, keep: np
     if decode and on_frame is None:
         raise ValueError("decode needs on_frame")
     time_base = Fraction(1, int(fps))
-    written = position = 0
+    written = 0
     try:
         with av.open(str(src)) as source, av.open(str(dst), "w") as out:
             stream = source.streams.video[0]
             copy = out.add_stream_from_template(template=stream, opaque=True)
             copy.time_base = time_base
-            previous_pts = None
-            for packet in _window_packets(source, stream, from_s, to_s, fps):
-                if not packet.is_keyframe:
-                    raise NotAllIntraError(f"frame {position} of the episode in {src.name} (from {from_s:.3f} s) is not "
-                                           "a keyframe: the video is not all-intra")
-                if previous_pts is not None and packet.pts <= previous_pts:
-                    raise NotAllIntraError(f"{src.name}: frame {position} of the window is stored out of order")
-                previous_pts = packet.pts
-                if written < len(keep) and keep[written] == position:
-                    if written in decode:
-                        for frame in stream.decode(packet):
-                            on_frame(frame.to_ndarray(format="rgb24"))
-                    packet.stream = copy
-                    packet.time_base = time_base
-                    packet.pts = packet.dts = written
-                    packet.duration = 1
-                    out.mux(packet)
-                    written += 1
-                position += 1
+            kept = _kept_packets_from_the_index(src, source, stream, from_s, to_s, fps, keep, window_frames)
+            if kept is None:
+                kept = _kept_packets_in_order(src, source, stream, from_s, to_s, fps, keep, window_frames)
+            for packet in kept:
+                if written in decode:
+                    for frame in stream.decode(packet):
+                        on_frame(frame.to_ndarray(format="rgb24"))
+                packet.stream = copy
+                packet.time_base = time_base
+                packet.pts = packet.dts = written
+                packet.duration = 1
+                out.mux(packet)
+                written += 1
             if decode:
                 for frame in stream.decode(None):  # a decoder that holds frames back gives them now
                     on_frame(frame.to_ndarray(format="rgb24"))
     except BaseException:
         dst.unlink(missing_ok=True)
         raise
-    if position != window_frames:
-        dst.unlink(missing_ok=True)
-        raise DatasetIntegrityError(f"{src}: the window [{from_s:.3f}, {to_s:.3f}) s holds {position} frames, "
-                                    f"the episode has {window_frames} rows")
     return written
 
 
@@ -118,6 +188,10 @@ def packet_count(path: Path) -> int:
 
 
 def is_all_intra(path: Path) -> bool:
+    """Every frame of the whole video `path` a keyframe: from an MP4's index, else from its packets."""
+    index = video_track_index(path)
+    if index is not None:
+        return index.all_intra
     with av.open(str(path)) as container:
         stream = container.streams.video[0]
         return all(p.is_keyframe for p in container.demux(stream) if p.pts is not None and p.size > 0)
