@@ -31,13 +31,11 @@ import tempfile
 import time
 from pathlib import Path
 
-
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(1, str(REPO / "tests"))  # synthetic_datasets: the source dataset, as the tests build it
 
 from synthetic_datasets import FPS, build_synthetic_source  # noqa: E402
-
 
 
 def copy_video_methods(dst: Path) -> str:

@@ -63,6 +63,10 @@ def test_the_run_time_attributes_exist_on_a_real_writer_session(tmp_path):
         assert all(isinstance(q, queue.Queue) for q in queues.values())
         assert all(isinstance(t, threading.Thread) for t in lerobot_api.attribute(session.encoder, "_threads").values())
         assert session.dropped_frames() == {}
+        # What the periodic writeback flushes: the encoder's own file, in a temp dir of the dataset.
+        (path,) = session.encoding_video_paths()
+        assert path.parent.parent == tmp_path / "ds" and lerobot_api.ENCODER_TEMP_DIR.match(path.parent.name)
+        assert path.suffix == ".mp4"
         session.save_episode()
         assert session.latest_episode["episode_index"] in (0, [0])
     finally:

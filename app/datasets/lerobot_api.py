@@ -99,7 +99,7 @@ CONTRACT: dict[str, dict[str, tuple[str, ...] | None]] = {
 INSTANCE_ATTRIBUTES = {
     "LeRobotDatasetMetadata": ("_version", "latest_episode"),
     "DatasetWriter": ("_streaming_encoder",),
-    "StreamingVideoEncoder": ("_frame_queues", "_threads", "_dropped_frames"),
+    "StreamingVideoEncoder": ("_frame_queues", "_threads", "_dropped_frames", "_video_paths"),
 }
 
 
@@ -430,6 +430,13 @@ class WriterSession:
             thread = threads.get(key)
             out.append((q.qsize(), q.maxsize, thread is None or thread.is_alive()))
         return out
+
+    def encoding_video_paths(self) -> list[Path]:
+        """The files lerobot's encoder is writing the episode's videos to (none before its first frame,
+        none for encoded videos)."""
+        if self.encoded_videos is not None:
+            return []
+        return [Path(p) for p in attribute(self.encoder, "_video_paths").values()]
 
     def dropped_frames(self) -> dict[str, int]:
         """Frames lerobot's encoder dropped per camera (its queue stayed full for 0.1 s)."""

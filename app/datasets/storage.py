@@ -5,20 +5,28 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import threading
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 
-def fsync_dir(path: Path) -> None:
+def _sync_quietly(path: Path, sync: Callable[[int], None]) -> None:
+    """`sync` (os.fsync, os.fdatasync) on `path` opened read-only; one that is gone or cannot be
+    synced is left alone."""
     try:
         fd = os.open(path, os.O_RDONLY)
     except OSError:
         return
     try:
-        os.fsync(fd)
+        sync(fd)
     except OSError:
         pass
     finally:
         os.close(fd)
+
+
+def fsync_dir(path: Path) -> None:
+    _sync_quietly(path, os.fsync)
 
 
 def fsync_file(path: Path) -> None:
@@ -56,3 +64,41 @@ class suppress_oserror:
         return exc_type is not None and issubclass(exc_type, OSError)
 
 
+
+
+class PeriodicWriteback:
+    """Writes growing files back to disk every `interval_s`, from a thread of its own, so the fsync
+    that makes them durable later (an episode's save) finds little left to write.
+
+    Linux may hold dirty pages for minutes (``vm.dirty_expire_centisecs``; 10 minutes on some
+    machines), so a 5-minute episode's two videos, about 190 MB, would all be written at the save:
+    0.25 s of it. ``paths()`` names the files at each round; one that is gone or unreadable is
+    skipped (an encoder that has not opened its file yet, a file moved by the save)."""
+
+    def __init__(self, paths: Callable[[], Iterable[Path]], *, interval_s: float = 2.0,
+                 name: str = "video writeback"):
+        self._paths = paths
+        self._interval_s = interval_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    def start(self) -> PeriodicWriteback:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive() and self._thread is not threading.current_thread():
+            self._thread.join()
+
+    def write_back_now(self) -> None:
+        try:
+            paths = list(self._paths())
+        except Exception:  # noqa: BLE001 - the owner is mid-change; the next round asks again
+            return
+        for path in paths:
+            _sync_quietly(path, os.fdatasync)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._interval_s):
+            self.write_back_now()

@@ -45,7 +45,7 @@ from app.datasets.repair import (
     repair_dataset,
     small_trailing_episode_files,
 )
-from app.datasets.storage import atomic_write_json, fsync_dir, fsync_file
+from app.datasets.storage import PeriodicWriteback, atomic_write_json, fsync_dir, fsync_file
 from app.datasets.video import decode_frames_at, packet_count
 
 logger = logging.getLogger(__name__)
@@ -130,6 +130,7 @@ class EpisodeDatasetWriter:
         self._episode_index: int | None = None
         self._frames = 0
         self._encoded_videos: dict | None = None
+        self._writeback: PeriodicWriteback | None = None  # the open episode's videos, while lerobot encodes them
         self.last_repair: RepairReport | None = None
 
     # state
@@ -251,6 +252,8 @@ class EpisodeDatasetWriter:
             raise
         if self._frames == 0:
             self._ds.name_encoder_threads()
+            if self._ds.encoded_videos is None:
+                self._writeback = PeriodicWriteback(self._ds.encoding_video_paths).start()
         self._frames += 1
 
     def _image_placeholders(self) -> dict:
@@ -289,6 +292,7 @@ class EpisodeDatasetWriter:
             )
         ds, index, length = self._ds, self._episode_index, self._frames
         start = time.perf_counter()
+        self._stop_writeback()
         if ds.encoded_videos is not None:
             try:
                 self._check_encoded_videos(ds.encoded_videos, index, length)
@@ -431,8 +435,14 @@ class EpisodeDatasetWriter:
             fsync_dir(d)
         atomic_write_json(self.root / INFO_BACKUP_PATH, info)
 
+    def _stop_writeback(self) -> None:
+        writeback, self._writeback = self._writeback, None
+        if writeback is not None:
+            writeback.stop()
+
     def discard(self) -> None:
         """Throw the episode in progress away; nothing of it stays on disk."""
+        self._stop_writeback()
         if self._ds is None:
             return
         ds = self._ds

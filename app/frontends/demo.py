@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from app.config import load_config, with_overrides
-from app.frontends.daemon_process import daemon_command
 from app.datasets.recording_meta import read_recording_meta
+from app.frontends.daemon_process import daemon_command
 
 
 def _load_dataset(path: Path):
