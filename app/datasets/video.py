@@ -149,6 +149,10 @@ def copy_frame_packets(src: Path, from_s: float, to_s: float, fps: int, keep: np
             stream = source.streams.video[0]
             copy = out.add_stream_from_template(template=stream, opaque=True)
             copy.time_base = time_base
+            if decode:
+                # One frame at a time, each on its own: the decoder's slice threads only add overhead
+                # (0.86 against 0.56 ms a 640x480 frame), and each camera has a thread of its own.
+                stream.codec_context.thread_count = 1
             kept = _kept_packets_from_the_index(src, source, stream, from_s, to_s, fps, keep, window_frames)
             if kept is None:
                 kept = _kept_packets_in_order(src, source, stream, from_s, to_s, fps, keep, window_frames)
