@@ -289,6 +289,32 @@ def test_an_episodes_own_all_intra_file_is_copied_by_seeking_to_the_kept_frames(
     assert copied == [raw_packets[k] for k in keep]
 
 
+def test_a_frame_away_from_its_time_sends_the_copy_back_to_reading_every_packet(tmp_path):
+    """A whole all-intra file whose frame 20 is stored two thirds of a frame late: seeking by time
+    cannot vouch for it, so the packets are read in order from the start, and the copy is still
+    each kept frame's own packet."""
+    from fractions import Fraction
+
+    src = tmp_path / "late_frame.mp4"
+    with av.open(str(src), "w") as out:
+        stream = out.add_stream("h264", FPS, options={"g": "1"})
+        stream.width, stream.height, stream.pix_fmt = W, H, "yuv420p"
+        stream.codec_context.time_base = Fraction(1, 3 * FPS)
+        for i in range(LENGTH):
+            frame = av.VideoFrame.from_ndarray(image(i, 0), format="rgb24")
+            frame.pts, frame.time_base = 3 * i + (2 if i == 20 else 0), Fraction(1, 3 * FPS)
+            out.mux(stream.encode(frame))
+        out.mux(stream.encode())
+    keep = np.array([3, 20, 25])
+    dst = tmp_path / "copy.mp4"
+    assert copy_frame_packets(src, 0.0, LENGTH / FPS, FPS, keep, dst, window_frames=LENGTH) == 3
+    with av.open(str(src)) as container:
+        packets = [bytes(p) for p in container.demux(container.streams.video[0]) if p.size > 0]
+    with av.open(str(dst)) as container:
+        copied = [bytes(p) for p in container.demux(container.streams.video[0]) if p.size > 0]
+    assert copied == [packets[k] for k in keep]
+
+
 def test_a_window_that_is_part_of_a_file_is_copied_from_its_own_frames(tmp_path):
     """Datasets of other tools put several episodes in one video file: the kept frames are then found
     by reading the window's packets in order, and are the window's, not the file's first frames."""

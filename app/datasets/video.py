@@ -30,9 +30,10 @@ def _window_packets(container, stream, from_s: float, to_s: float, fps: float) -
     """
     half = 0.5 / fps
     seconds_per_tick = float(stream.time_base)  # a float: Fraction arithmetic per packet costs more than the copy
-    if from_s > half:
-        # Lands on the keyframe at or before the window (in an all-intra video: its first frame).
-        container.seek(max(0, round(from_s / seconds_per_tick) - 1), stream=stream, backward=True)
+    # Lands on the keyframe at or before the window (in an all-intra video: its first frame), wherever
+    # the container was read to before.
+    start = max(0, round(from_s / seconds_per_tick) - 1) if from_s > half else 0
+    container.seek(start, stream=stream, backward=True)
     for packet in container.demux(stream):
         if packet.pts is None or packet.size == 0:
             continue
@@ -57,6 +58,10 @@ def whole_file_frames(stream, from_s: float, to_s: float, fps: float) -> int | N
     if abs(first_s - from_s) < half and abs(end_s - to_s) < half and abs(end_s - first_s - frames / fps) < half:
         return int(frames)
     return None
+
+
+# Kept frames at most this far apart are reached by reading on rather than by seeking.
+_READ_THROUGH_FRAMES = 4
 
 
 def _kept_packets_from_the_index(src: Path, container, stream, from_s: float, to_s: float, fps: float,
@@ -92,10 +97,6 @@ def _kept_packets_from_the_index(src: Path, container, stream, from_s: float, to
             return None
         packets.append(packet)
     return packets
-
-
-# Kept frames at most this far apart are reached by reading on rather than by seeking.
-_READ_THROUGH_FRAMES = 4
 
 
 def _kept_packets_in_order(src: Path, container, stream, from_s: float, to_s: float, fps: float,
