@@ -28,23 +28,32 @@ class VideoTrackIndex:
         return self.samples > 0 and self.sync_samples == self.samples
 
 
+def _box_header(header: bytes, offset: int, end: int) -> tuple[bytes, int, int]:
+    """(type, header size, box size) of the box whose first bytes (up to 16) are `header`, at `offset`
+    in a parent (or file) ending at `end`; ValueError when the box does not fit."""
+    if len(header) < 8:
+        raise ValueError(f"truncated box header at {offset}")
+    size, kind = struct.unpack_from(">I4s", header)
+    header_size = 8
+    if size == 1:
+        if len(header) < 16:
+            raise ValueError(f"truncated box header at {offset}")
+        (size,) = struct.unpack_from(">Q", header, 8)
+        header_size = 16
+    elif size == 0:
+        size = end - offset  # to the end of its parent
+    if size < header_size or offset + size > end:
+        raise ValueError(f"box {kind!r} at {offset} overruns its parent")
+    return kind, header_size, size
+
+
 def _boxes(data: bytes, start: int = 0, end: int | None = None):
     """(type, payload start, payload end) of the boxes laid end to end in data[start:end]."""
     end = len(data) if end is None else end
     offset = start
     while offset + 8 <= end:
-        size, kind = struct.unpack_from(">I4s", data, offset)
-        header = 8
-        if size == 1:
-            if offset + 16 > end:
-                raise ValueError("truncated box header")
-            (size,) = struct.unpack_from(">Q", data, offset + 8)
-            header = 16
-        elif size == 0:
-            size = end - offset
-        if size < header or offset + size > end:
-            raise ValueError(f"box {kind!r} at {offset} overruns its parent")
-        yield kind, offset + header, offset + size
+        kind, header_size, size = _box_header(data[offset:offset + 16], offset, end)
+        yield kind, offset + header_size, offset + size
         offset += size
 
 
@@ -56,27 +65,14 @@ def _child(data: bytes, start: int, end: int, kind: bytes) -> tuple[int, int] | 
 
 
 def _read_moov(path: Path) -> bytes | None:
-    """The payload of the file's top-level moov box (None when there is none)."""
+    """The payload of the file's top-level moov box (None when there is none). The top-level boxes
+    are stepped over by their headers: the media data (mdat) is never read."""
     with open(path, "rb") as f:
-        f.seek(0, 2)
-        file_size = f.tell()
+        file_size = f.seek(0, 2)
         offset = 0
         while offset + 8 <= file_size:
             f.seek(offset)
-            header = f.read(16)
-            if len(header) < 8:
-                return None
-            size, kind = struct.unpack_from(">I4s", header)
-            header_size = 8
-            if size == 1:
-                if len(header) < 16:
-                    return None
-                (size,) = struct.unpack_from(">Q", header, 8)
-                header_size = 16
-            elif size == 0:
-                size = file_size - offset
-            if size < header_size or offset + size > file_size:
-                return None
+            kind, header_size, size = _box_header(f.read(16), offset, file_size)
             if kind == b"moov":
                 if size > _MAX_MOOV_BYTES:
                     return None

@@ -64,8 +64,6 @@ class suppress_oserror:
         return exc_type is not None and issubclass(exc_type, OSError)
 
 
-
-
 class PeriodicWriteback:
     """Writes growing files back to disk every `interval_s`, from a thread of its own, so the fsync
     that makes them durable later (an episode's save) finds little left to write.

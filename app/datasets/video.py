@@ -186,7 +186,10 @@ def frame_packet(path: Path, from_s: float, to_s: float, fps: float, position: i
 
 
 def packet_count(path: Path) -> int:
-    """Frames (non-empty packets) of the whole video `path`, without decoding."""
+    """Frames of the whole video `path`, without decoding: from an MP4's index, else its non-empty packets."""
+    index = video_track_index(path)
+    if index is not None:
+        return index.samples
     with av.open(str(path)) as container:
         stream = container.streams.video[0]
         return sum(1 for p in container.demux(stream) if p.pts is not None and p.size > 0)

@@ -205,21 +205,21 @@ class EpisodeDatasetWriter:
                                        queue_maxsize=self.encoder_queue_maxsize,
                                        encoded_video_keys=self.video_feature_keys)
 
-    def encoded_video_path(self, key: str) -> Path:
-        """Where the open episode's encoded video of camera `key` goes (a session opened with
-        ``encoded_videos``): the file must be there, one frame per added row, when save() runs."""
+    def _encoded_video_files(self) -> lerobot_api.EncodedVideoFiles:
         files = self._ds.encoded_videos if self._ds is not None else None
         if files is None:
             raise RuntimeError("no session taking encoded videos: open(encoded_videos=...) first")
-        return files.path(key)
+        return files
+
+    def encoded_video_path(self, key: str) -> Path:
+        """Where the open episode's encoded video of camera `key` goes (a session opened with
+        ``encoded_videos``): the file must be there, one frame per added row, when save() runs."""
+        return self._encoded_video_files().path(key)
 
     def set_encoded_video_stats(self, key: str, stats: dict | None) -> None:
         """The image stats of the open episode's encoded video of camera `key` (see
         lerobot_api.ImageStats), when the caller has them: save() then decodes nothing of that video."""
-        files = self._ds.encoded_videos if self._ds is not None else None
-        if files is None:
-            raise RuntimeError("no session taking encoded videos: open(encoded_videos=...) first")
-        files.set_stats(key, stats)
+        self._encoded_video_files().set_stats(key, stats)
 
     def _check_compatible(self, info: dict) -> None:
         problems = describe_mismatch(info, fps=self.fps, features=self.features, robot_type=self.robot_type)
