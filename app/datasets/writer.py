@@ -45,7 +45,7 @@ from app.datasets.repair import (
     repair_dataset,
     small_trailing_episode_files,
 )
-from app.datasets.storage import PeriodicWriteback, atomic_write_json, fsync_dir, fsync_file
+from app.datasets.storage import PeriodicWriteback, atomic_write_json, fsync_dir, fsync_file, writeback_supported
 from app.datasets.video import decode_frames_at, packet_count
 
 logger = logging.getLogger(__name__)
@@ -252,7 +252,7 @@ class EpisodeDatasetWriter:
             raise
         if self._frames == 0:
             self._ds.name_encoder_threads()
-            if self._ds.encoded_videos is None:
+            if self._ds.encoded_videos is None and writeback_supported():
                 self._writeback = PeriodicWriteback(self._ds.encoding_video_paths).start()
         self._frames += 1
 
