@@ -48,6 +48,8 @@ def test_daemon_socket_ctl_and_sigterm_saves(tmp_path):
         run.wait_for(r"engaged")
         mode = stat.S_IMODE(os.stat(socket_path).st_mode)
         assert mode == 0o600, oct(mode)
+        # The log line comes from the tick that engaged; the status is the snapshot it publishes next.
+        wait_until(lambda: send_command(socket_path, "status")["state"] == "teleop", 10, what="teleop in the status")
         status = _ctl(socket_path, "status")
         assert status["ok"] and status["state"] == "teleop" and status["activity"] == "idle"
 
