@@ -19,7 +19,9 @@ from recording_helpers import (
 )
 
 from app.datasets.errors import DatasetMismatchError
+from app.datasets.frame_histograms import logged_episodes
 from app.recording.session import Session, SessionState
+from app.standardize.copy import read_isr_meta
 
 
 def _run(session: Session):
@@ -127,6 +129,9 @@ def test_isr_copy_frames_come_from_their_source_frames(tmp_path):
         isr_stamps = video_stamps(config.isr_dir, 0, key)
         assert len(raw_stamps) == len(raw0) and len(isr_stamps) == len(isr0)
         assert isr_stamps == [raw_stamps[i] for i in source]
+    # The copy's image stats came from the histograms logged while recording, removed once it was done.
+    assert read_isr_meta(config.isr_dir)["episodes"]["0"]["image_stats"] == "recorded frames"
+    assert logged_episodes(config.raw_dir) == []
 
 
 def test_resume_refuses_a_different_rig(tmp_path):

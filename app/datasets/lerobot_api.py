@@ -325,19 +325,24 @@ class ImageStats:
     """
 
     def __init__(self):
-        self._downsample = lerobot_name("lerobot.datasets.compute_stats", "auto_downsample_height_width")
         self._histograms: np.ndarray | None = None
         self._pixels_per_frame = 0
         self.frames_added = 0
 
     def add(self, frame: np.ndarray) -> None:
-        small = self._downsample(np.asarray(frame, dtype=np.uint8).transpose(2, 0, 1))
+        histogram, pixels = frame_histogram(frame)
+        self.add_histograms(histogram[None], pixels)
+
+    def add_histograms(self, histograms: np.ndarray, pixels_per_frame: int) -> None:
+        """Frames given by their histograms from :func:`frame_histogram` (frames x channels x 256)."""
+        histograms = np.asarray(histograms)
+        if len(histograms) == 0:
+            return
         if self._histograms is None:
-            self._histograms = np.zeros((small.shape[0], 256), dtype=np.int64)
-        for channel, plane in enumerate(small):
-            self._histograms[channel] += np.bincount(plane.ravel(), minlength=256)
-        self._pixels_per_frame = small.shape[1] * small.shape[2]
-        self.frames_added += 1
+            self._histograms = np.zeros(histograms.shape[1:], dtype=np.int64)
+        self._histograms += histograms.sum(axis=0, dtype=np.int64)
+        self._pixels_per_frame = int(pixels_per_frame)
+        self.frames_added += len(histograms)
 
     def result(self, frames_in_video: int) -> dict | None:
         """The stats of the frames added, counted as `frames_in_video` frames; None under 2 frames,
@@ -366,6 +371,17 @@ class ImageStats:
             stats[f"q{int(q * 100):02d}"] = np.array([float(np.searchsorted(c, q * n))
                                                       for c, n in zip(cumulative, counts)])
         return stats
+
+
+def frame_histogram(frame: np.ndarray) -> tuple[np.ndarray, int]:
+    """Per-channel counts of the 256 pixel values of an RGB frame (H x W x C uint8) downsampled by
+    lerobot's stats rule, and the pixels per channel counted: what :class:`ImageStats` adds up."""
+    downsample = lerobot_name("lerobot.datasets.compute_stats", "auto_downsample_height_width")
+    small = downsample(np.asarray(frame, dtype=np.uint8).transpose(2, 0, 1))
+    histogram = np.empty((small.shape[0], 256), dtype=np.int64)
+    for channel, plane in enumerate(small):
+        histogram[channel] = np.bincount(plane.ravel(), minlength=256)
+    return histogram, small.shape[1] * small.shape[2]
 
 
 def image_stats(frames: Iterable[np.ndarray], frames_in_video: int) -> dict | None:

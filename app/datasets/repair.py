@@ -20,7 +20,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from app.datasets import lerobot_api
+from app.datasets import frame_histograms, lerobot_api
 from app.datasets.editing import stats_of_episodes, write_dataset_stats
 from app.datasets.errors import DatasetRepairError
 from app.datasets.features import video_keys
@@ -277,6 +277,7 @@ def repair_dataset(
                 f"{root}: {INFO_PATH} is missing or unreadable and there is no {INFO_BACKUP_PATH}; "
                 f"{len(rows)} finished episode(s) cannot be described"
             )
+        shutil.rmtree(root / frame_histograms.HISTOGRAMS_DIR, ignore_errors=True)  # no episode was committed
         leftovers = {p.name for p in root.iterdir()}
         if leftovers <= SKELETON_ENTRIES:
             shutil.rmtree(root)
@@ -306,6 +307,9 @@ def repair_dataset(
             break
         kept.append(row)
     kept_ids = {r["episode_index"] for r in kept}
+    # Frame histograms logged for episodes that were never committed (or were just rolled back).
+    frame_histograms.remove_logs(root, from_=len(kept))
+    frame_histograms.remove_empty_folder(root)
     report.dropped_episodes = [r["episode_index"] for r in rows if r["episode_index"] not in kept_ids]
 
     # Metadata files: keep, rewrite without dropped rows, or delete.

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from app.datasets.features import depth_keys, video_keys
+from app.datasets.frame_histograms import FrameHistogramLog
 from app.datasets.writer import EpisodeDatasetWriter
 
 log = logging.getLogger(__name__)
@@ -55,12 +57,21 @@ _STOP = object()
 
 
 class RecorderThread:
-    """Owns the raw dataset writer; commands are processed strictly in order."""
+    """Owns the raw dataset writer; commands are processed strictly in order.
+
+    With ``log_frame_histograms`` each episode's colour frames are also logged as pixel histograms
+    (:mod:`app.datasets.frame_histograms`), from which the standardized copy takes its image stats
+    without decoding; a failure there only costs the copy that saving (it decodes instead)."""
 
     def __init__(self, raw_dir: Path, *, fps: int, features: dict, robot_type: str,
                  vcodec: str, encoder_threads: int, crf: int, preset: str | None = None, gop: int = 1,
-                 on_outcome: Callable[[EpisodeOutcome], None], max_queued_frames: int = 120):
+                 on_outcome: Callable[[EpisodeOutcome], None], max_queued_frames: int = 120,
+                 log_frame_histograms: bool = False):
         self.raw_dir = raw_dir
+        depth = set(depth_keys(features))
+        self._histogram_keys = ([k for k in video_keys(features) if k not in depth]
+                                if log_frame_histograms else [])
+        self._histograms: FrameHistogramLog | None = None
         self.writer_kwargs = dict(fps=fps, features=features, robot_type=robot_type, vcodec=vcodec,
                                   encoder_threads=encoder_threads, crf=crf, preset=preset, gop=gop)
         self.on_outcome = on_outcome
@@ -112,6 +123,7 @@ class RecorderThread:
                     self._finish(item)
                 elif self._failed_message is None and self._writer is not None:
                     item["task"] = self._task
+                    self._log_histograms(item)
                     self._writer.add_frame(item)
                     self._frames_in_episode += 1
             except Exception as exc:  # noqa: BLE001 - reported to the session, never fatal
@@ -126,6 +138,37 @@ class RecorderThread:
         if self._writer is None:
             self._writer = EpisodeDatasetWriter(self.raw_dir, **self.writer_kwargs)
             self._writer.open()
+        self._discard_histograms()
+        if self._histogram_keys:
+            try:
+                self._histograms = FrameHistogramLog(self.raw_dir, self._writer.episode_index, self._histogram_keys)
+            except OSError:
+                log.warning("cannot log this episode's frame histograms; its copy decodes its frames instead",
+                            exc_info=True)
+
+    def _log_histograms(self, frame: dict) -> None:
+        if self._histograms is None:
+            return
+        try:
+            self._histograms.add(frame)
+        except Exception:  # noqa: BLE001 - the log is a cache: the copy decodes instead
+            log.warning("logging frame histograms failed; this episode's copy decodes its frames instead",
+                        exc_info=True)
+            self._discard_histograms()
+
+    def _finish_histograms(self) -> None:
+        if self._histograms is None:
+            return
+        try:
+            self._histograms.finish()
+        except Exception:  # noqa: BLE001
+            log.warning("finishing the frame histograms failed; the copy decodes its frames instead", exc_info=True)
+            self._discard_histograms()
+
+    def _discard_histograms(self) -> None:
+        histograms, self._histograms = self._histograms, None
+        if histograms is not None:
+            histograms.discard()
 
     def _prepare_next(self) -> None:
         """Opens the next episode's writer session right after a save, while nothing records:
@@ -154,6 +197,7 @@ class RecorderThread:
             if writer is None:
                 outcome = EpisodeOutcome(OutcomeKind.FAILED, None, 0, self._failed_message or "no episode open")
             elif self._failed_message is not None or not end.save or length == 0:
+                self._discard_histograms()
                 writer.discard()
                 if self._failed_message is not None:
                     outcome = EpisodeOutcome(OutcomeKind.FAILED, None, length, self._failed_message)
@@ -161,12 +205,15 @@ class RecorderThread:
                     msg = end.reason or ("empty episode" if end.save else "discarded")
                     outcome = EpisodeOutcome(OutcomeKind.DISCARDED, None, length, msg)
             else:
+                self._finish_histograms()  # before the save: the copy worker hears of the episode after it
                 saved = writer.save()
+                self._histograms = None  # the copy worker's now: it removes the log once the copy is done
                 outcome = EpisodeOutcome(OutcomeKind.SAVED, saved.episode_index, saved.length,
                                          save_latency_s=time.monotonic() - end.requested_at,
                                          timing=end.timing)
         except Exception as exc:  # noqa: BLE001
             log.exception("saving the episode failed")
+            self._discard_histograms()
             outcome = EpisodeOutcome(OutcomeKind.FAILED, None, length, f"{type(exc).__name__}: {exc}")
         self._failed_message = None
         self._episode_open = False

@@ -168,7 +168,9 @@ class Session:
             cfg.raw_dir, fps=cfg.fps, features=self.features, robot_type=ROBOT_TYPE,
             vcodec=cfg.dataset.video_codec, encoder_threads=cfg.dataset.encoder_threads,
             crf=cfg.dataset.crf, preset=cfg.dataset.video_preset, gop=cfg.dataset.gop,
-            on_outcome=self._outcomes.put)
+            on_outcome=self._outcomes.put,
+            # Image stats of a remuxed copy without decoding; a re-encoded copy gets them from its encoder.
+            log_frame_histograms=self._standardized_copies and cfg.dataset.gop == 1)
         self.recorder.start()
         if not self._standardized_copies:
             return

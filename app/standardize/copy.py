@@ -29,7 +29,8 @@ import numpy as np
 
 from app.datasets import lerobot_api
 from app.datasets.errors import DatasetError, DatasetIntegrityError
-from app.datasets.features import SOURCE_FRAME_INDEX_KEY, depth_keys, isr_features, user_features
+from app.datasets.features import CAPTURE_TIME_KEY, SOURCE_FRAME_INDEX_KEY, depth_keys, isr_features, user_features
+from app.datasets.frame_histograms import recorded_histograms
 from app.datasets.layout import committed_episodes, read_info
 from app.datasets.reader import EpisodeData, read_episode
 from app.datasets.repair import repair_dataset
@@ -48,6 +49,10 @@ ISR_META_VERSION = 1
 # How the copy's videos are made ("video" of an episode in meta/isr.json), and what callers may ask for.
 REMUX = "remux"
 REENCODE = "reencode"
+# Where a remuxed episode's image stats come from ("image_stats" in meta/isr.json): the histograms
+# logged of the frames as recorded, or the kept frames decoded from the copied packets.
+RECORDED_FRAMES = "recorded frames"
+DECODED_FRAMES = "decoded frames"
 VIDEO_CHOICES = ("auto", REENCODE)  # auto: remux where the raw videos allow it
 
 # ── writing the copy ────────────────────────────────────────────────────────────────────
@@ -123,7 +128,7 @@ def standardize_episode(
             try:
                 _open_in_order(writer, copy_index, isr_dir, episode_index,
                                encoded_videos=_remuxed_video_info(raw_info, episode.video_keys))
-                saved = _copy_packets(episode, indices, writer, progress)
+                saved = _copy_packets(episode, indices, writer, progress, info)
                 info["video"] = REMUX
             except NotAllIntraError as exc:
                 writer.discard()
@@ -175,18 +180,30 @@ def _scalar_frame(episode: EpisodeData, i: int, scalar_keys: list[str], features
     return frame
 
 
-def _copy_packets(episode: EpisodeData, indices: np.ndarray, writer: EpisodeDatasetWriter, progress) -> SavedEpisode:
+def _copy_packets(episode: EpisodeData, indices: np.ndarray, writer: EpisodeDatasetWriter, progress,
+                  info: dict) -> SavedEpisode:
     """The kept frames' compressed packets copied into the writer's video files, each camera in a
     thread of its own while the rows are added (PyAV reads, writes and decodes without the GIL); each
-    camera's image stats from lerobot's sample of the kept frames, decoded from their packets on the
-    way. NotAllIntraError (before anything is committed) when a raw frame is not a keyframe."""
+    camera's image stats from lerobot's sample of the kept frames: from the histograms the recorder
+    logged of them where there is a log of the episode, else decoded from their packets on the way
+    (``info["image_stats"]`` says which). NotAllIntraError (before anything is committed) when a raw
+    frame is not a keyframe."""
     sample = lerobot_api.stats_sample_positions(len(indices))
+    capture_times = episode.columns.get(CAPTURE_TIME_KEY)
+    stats_from: dict[str, str] = {}
 
     def copy_camera(key: str) -> tuple[int, dict | None]:
         path, from_s, to_s = episode.video_files[key]
         stats = lerobot_api.ImageStats()
+        logged = (recorded_histograms(episode.root, episode.episode_index, key, capture_times)
+                  if capture_times is not None else None)
+        if logged is not None:
+            counts, pixels_per_frame = logged
+            stats.add_histograms(counts[indices[sample]], pixels_per_frame)
+        stats_from[key] = RECORDED_FRAMES if logged is not None else DECODED_FRAMES
         written = copy_frame_packets(path, from_s, to_s, episode.fps, indices, writer.encoded_video_path(key),
-                                     window_frames=episode.length, decode=sample, on_frame=stats.add)
+                                     window_frames=episode.length, decode=() if logged is not None else sample,
+                                     on_frame=stats.add)
         return written, stats.result(len(indices))
 
     features = user_features(episode.features)
@@ -207,7 +224,10 @@ def _copy_packets(episode: EpisodeData, indices: np.ndarray, writer: EpisodeData
             writer.set_encoded_video_stats(key, stats)
             if progress is not None:
                 progress(episode.length * (n + 1) // len(keys), episode.length)
-    return writer.save()
+    saved = writer.save()
+    info["image_stats"] = (RECORDED_FRAMES if stats_from and set(stats_from.values()) == {RECORDED_FRAMES}
+                           else DECODED_FRAMES)
+    return saved
 
 
 def _copy_frames(episode: EpisodeData, indices: np.ndarray, writer: EpisodeDatasetWriter, progress) -> SavedEpisode:

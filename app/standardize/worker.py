@@ -57,6 +57,7 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
     configure_process(log_level=None)
     # Import everything (torch, lerobot) now, at start-up, not during a recording.
     lerobot_api.import_dataset_stack()
+    from app.datasets.frame_histograms import remove_logs
     from app.standardize.copy import complete_pending
 
     selector = isr_selector(isr, gripper_max_m=gripper_max_m)
@@ -95,6 +96,9 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
             def finished(result) -> None:
                 # CLOCK_MONOTONIC is the machine's, so the recording process can compare it with its own
                 events.put(("done", result.episode_index, result.kept, result.total, time.monotonic()))
+                # The frame histograms the recorder logged are of no use once the copy is committed
+                # (earlier ones too: a crash can fall between a commit and this).
+                remove_logs(Path(raw_dir), below=result.episode_index + 1)
 
             complete_pending(Path(raw_dir), Path(isr_dir), selector, vcodec=vcodec, progress=progress,
                              writer_kwargs=writer_kwargs, on_start=started, on_episode=finished,
