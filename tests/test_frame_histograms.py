@@ -166,3 +166,4 @@ def test_a_frame_histogram_is_lerobots_downsampled_pixels_counted(size):
     assert pixels == small.shape[0] * small.shape[1]
     for channel in range(3):
         assert histogram[channel].tolist() == np.bincount(small[..., channel].ravel(), minlength=256).tolist()
+

@@ -207,3 +207,25 @@ def test_default_isr_selector_falls_back_to_the_frame_grid_when_clock_steps(raw)
     episode.columns["capture_time_ns"][5, 0] = episode.columns["capture_time_ns"][4, 0]  # wall clock stepped
     selection = default_isr_selector()(episode)
     assert selection.info["timestamps"].startswith("frame_index/fps")
+
+
+
+def test_the_copy_worker_loads_the_configured_isr_kernels_before_the_first_copy():
+    # A fresh interpreter, as the worker is: no kernel is loaded before the warm-up, the DP ones after,
+    # for every keyframes mode the config takes.
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = """
+from dataclasses import replace
+import isr._kernel as kernel
+from app.config import KEYFRAME_MODES, load_config
+from app.standardize.worker import warm_up_isr
+used = ("isr_dp", "backtrack", "path_cost")
+assert all(not getattr(kernel, name).signatures for name in used)
+for mode in KEYFRAME_MODES:
+    warm_up_isr(replace(load_config().isr, keyframes=mode))
+    assert all(getattr(kernel, name).signatures for name in used), mode
+"""
+    subprocess.run([sys.executable, "-c", script], cwd=Path(__file__).resolve().parents[1], check=True, timeout=120)

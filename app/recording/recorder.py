@@ -61,7 +61,7 @@ class RecorderThread:
 
     With ``log_frame_histograms`` each episode's colour frames are also logged as pixel histograms
     (:mod:`app.datasets.frame_histograms`), from which the standardized copy takes its image stats
-    without decoding; a failure there only costs the copy that saving (it decodes instead)."""
+    without decoding. A failure there costs only the log: that episode's copy decodes its frames instead."""
 
     def __init__(self, raw_dir: Path, *, fps: int, features: dict, robot_type: str,
                  vcodec: str, encoder_threads: int, crf: int, preset: str | None = None, gop: int = 1,

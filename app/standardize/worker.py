@@ -61,6 +61,7 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
     from app.standardize.copy import complete_pending
 
     selector = isr_selector(isr, gripper_max_m=gripper_max_m)
+    warm_up_isr(isr)
     writer_kwargs = {"encoder_threads": encoder_threads, "crf": crf, "preset": preset}
     parent = os.getppid()
     prepared = False  # the copy repaired and meta/isr.json checked, by this process, with no error since
@@ -110,6 +111,21 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
         events.put(("idle",))
         if stop_after:
             return
+
+
+def warm_up_isr(settings: ISRSettings) -> None:
+    """Run the configured ISR once on a short made-up path, so that its compiled kernels are loaded from
+    numba's cache now (about 0.2 s) and not in the first copy of the session."""
+    import numpy as np
+
+    import isr
+    from app.standardize.signals import isr_params, keyframes_mode
+
+    frames = 60
+    t = np.arange(frames) / 30.0
+    positions = np.stack([0.3 + 0.1 * np.sin(t), 0.1 * np.cos(2 * t), 0.2 + 0.05 * t], axis=1)
+    gripper = (t > t[frames // 2]).astype(np.float64)  # one gripper change: its keyframe rules run too
+    isr.resample(positions, t, params=isr_params(settings), gripper=gripper, keyframes=keyframes_mode(settings.keyframes))
 
 
 def isr_selector(isr: ISRSettings, *, gripper_max_m: float):
