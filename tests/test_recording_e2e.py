@@ -19,7 +19,7 @@ from recording_helpers import (
 )
 
 from app.datasets.errors import DatasetMismatchError
-from app.datasets.frame_histograms import logged_episodes
+from app.datasets.frame_histograms import HISTOGRAMS_DIR, logged_episodes
 from app.recording.session import Session, SessionState
 from app.standardize.copy import read_isr_meta
 
@@ -131,7 +131,7 @@ def test_isr_copy_frames_come_from_their_source_frames(tmp_path):
         assert isr_stamps == [raw_stamps[i] for i in source]
     # The copy's image stats came from the histograms logged while recording, removed once it was done.
     assert read_isr_meta(config.isr_dir)["episodes"]["0"]["image_stats"] == "recorded frames"
-    assert logged_episodes(config.raw_dir) == []
+    assert logged_episodes(config.raw_dir) == [] and not (config.raw_dir / HISTOGRAMS_DIR).exists()
 
 
 def test_resume_refuses_a_different_rig(tmp_path):

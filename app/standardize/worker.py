@@ -57,7 +57,7 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
     configure_process(log_level=None)
     # Import everything (torch, lerobot) now, at start-up, not during a recording.
     lerobot_api.import_dataset_stack()
-    from app.datasets.frame_histograms import remove_logs
+    from app.datasets.frame_histograms import remove_empty_folder, remove_logs
     from app.standardize.copy import complete_pending
 
     selector = isr_selector(isr, gripper_max_m=gripper_max_m)
@@ -75,6 +75,7 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
         except (EOFError, OSError):
             return
         if msg == _STOP:
+            remove_empty_folder(Path(raw_dir))  # asked to stop: the recorder has stopped, no log is begun
             return
         # Coalesce bursts of sync requests: one pass completes everything pending. A stop
         # queued behind them still lets that pass run first.
@@ -110,6 +111,7 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
             events.put(("error", None, f"{type(exc).__name__}: {exc}"))
         events.put(("idle",))
         if stop_after:
+            remove_empty_folder(Path(raw_dir))
             return
 
 
