@@ -57,19 +57,24 @@ class FrameHistogramLog:
         self._keys = list(keys)
         self._files = {key: open(self.directory / f"{key}.bin", "wb") for key in self._keys}  # noqa: SIM115
         self._layout: dict[str, dict] = {}
-        self._first_times: list[int] | None = None
-        self._last_times: list[int] | None = None
+        self._dtypes: dict[str, np.dtype] = {}
+        self._first_times: np.ndarray | None = None
+        self._last_times: np.ndarray | None = None
         self.frames = 0
 
     def add(self, frame: dict) -> None:
+        # Runs in the recorder thread once per frame: the per-frame work is the counting and the write.
         for key, file in self._files.items():
             histogram, pixels = lerobot_api.frame_histogram(frame[key])
-            layout = self._layout.setdefault(key, {"channels": int(histogram.shape[0]), "pixels_per_frame": pixels,
-                                                   "dtype": _count_dtype(pixels).str})
+            layout = self._layout.get(key)
+            if layout is None:
+                self._dtypes[key] = _count_dtype(pixels)
+                layout = self._layout[key] = {"channels": int(histogram.shape[0]), "pixels_per_frame": pixels,
+                                              "dtype": self._dtypes[key].str}
             if histogram.shape[0] != layout["channels"] or pixels != layout["pixels_per_frame"]:
                 raise ValueError(f"{key}: frame {self.frames} has another size than the episode's first")
-            file.write(histogram.astype(layout["dtype"]).tobytes())
-        times = [int(t) for t in np.asarray(frame["capture_time_ns"]).reshape(-1)]
+            file.write(histogram.astype(self._dtypes[key]).tobytes())
+        times = frame["capture_time_ns"]  # a fresh array each tick: kept by reference, read at finish()
         if self._first_times is None:
             self._first_times = times
         self._last_times = times
@@ -78,8 +83,8 @@ class FrameHistogramLog:
     def finish(self) -> None:
         """Close the files and write meta.json (plainly: a log lost to a power cut is only recomputed)."""
         self._close_files()
-        meta = {"frames": self.frames, "first_capture_time_ns": self._first_times,
-                "last_capture_time_ns": self._last_times, "videos": self._layout}
+        meta = {"frames": self.frames, "first_capture_time_ns": _time_row(self._first_times),
+                "last_capture_time_ns": _time_row(self._last_times), "videos": self._layout}
         tmp = self.directory / f".{_META}.tmp"
         tmp.write_text(json.dumps(meta), encoding="utf-8")
         os.replace(tmp, self.directory / _META)
@@ -91,6 +96,10 @@ class FrameHistogramLog:
     def _close_files(self) -> None:
         for file in self._files.values():
             file.close()
+
+
+def _time_row(times) -> list[int] | None:
+    return None if times is None else [int(t) for t in np.asarray(times).reshape(-1)]
 
 
 def recorded_histograms(root: Path, episode_index: int, key: str, capture_time_ns: np.ndarray

@@ -189,26 +189,24 @@ def _copy_packets(episode: EpisodeData, indices: np.ndarray, writer: EpisodeData
     (``info["image_stats"]`` says which). NotAllIntraError (before anything is committed) when a raw
     frame is not a keyframe."""
     sample = lerobot_api.stats_sample_positions(len(indices))
+    keys = episode.video_keys
     capture_times = episode.columns.get(CAPTURE_TIME_KEY)
-    stats_from: dict[str, str] = {}
+    logged = {key: recorded_histograms(episode.root, episode.episode_index, key, capture_times)
+              if capture_times is not None else None for key in keys}
 
     def copy_camera(key: str) -> tuple[int, dict | None]:
         path, from_s, to_s = episode.video_files[key]
         stats = lerobot_api.ImageStats()
-        logged = (recorded_histograms(episode.root, episode.episode_index, key, capture_times)
-                  if capture_times is not None else None)
-        if logged is not None:
-            counts, pixels_per_frame = logged
+        if logged[key] is not None:
+            counts, pixels_per_frame = logged[key]
             stats.add_histograms(counts[indices[sample]], pixels_per_frame)
-        stats_from[key] = RECORDED_FRAMES if logged is not None else DECODED_FRAMES
         written = copy_frame_packets(path, from_s, to_s, episode.fps, indices, writer.encoded_video_path(key),
-                                     window_frames=episode.length, decode=() if logged is not None else sample,
+                                     window_frames=episode.length, decode=() if logged[key] is not None else sample,
                                      on_frame=stats.add)
         return written, stats.result(len(indices))
 
     features = user_features(episode.features)
     scalar_keys = [k for k, ft in features.items() if ft["dtype"] != "video"]
-    keys = episode.video_keys
     with ThreadPoolExecutor(max_workers=max(1, len(keys)), thread_name_prefix="packet-copy") as pool:
         copies = {key: pool.submit(copy_camera, key) for key in keys}
         for i in indices:
@@ -225,8 +223,7 @@ def _copy_packets(episode: EpisodeData, indices: np.ndarray, writer: EpisodeData
             if progress is not None:
                 progress(episode.length * (n + 1) // len(keys), episode.length)
     saved = writer.save()
-    info["image_stats"] = (RECORDED_FRAMES if stats_from and set(stats_from.values()) == {RECORDED_FRAMES}
-                           else DECODED_FRAMES)
+    info["image_stats"] = RECORDED_FRAMES if keys and all(logged.values()) else DECODED_FRAMES
     return saved
 
 
