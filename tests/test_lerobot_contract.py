@@ -145,28 +145,37 @@ def test_image_stats_agree_with_lerobots_streaming_encoder_statistics():
     assert lerobot_api.image_stats(frames[:1], frames_in_video=1) is None  # as lerobot's encoder
 
 
-def test_lerobots_writer_takes_encoded_videos_through_the_encoder_protocol(tmp_path):
-    import av
-
+def _encoded_video_session(root: Path) -> lerobot_api.WriterSession:
+    """lerobot's writer on a new one-camera (32 x 32) dataset at `root`, taking its video as a file."""
     features = build_features(("front",), height=32, width=32)
-    meta = lerobot_api.create_metadata(repo_id="local/contract", fps=30, robot_type="piper", root=tmp_path / "ds",
+    meta = lerobot_api.create_metadata(repo_id="local/contract", fps=30, robot_type="piper", root=root,
                                        features={k: {**v, "shape": tuple(v["shape"])} for k, v in features.items()})
     encoder = lerobot_api.rgb_encoder_config(vcodec="h264", crf=30, preset="ultrafast", gop=1)
-    session = lerobot_api.open_writer(meta, encoder_config=encoder, encoder_threads=1, queue_maxsize=30,
-                                      encoded_video_keys=["observation.images.front"])
+    return lerobot_api.open_writer(meta, encoder_config=encoder, encoder_threads=1, queue_maxsize=30,
+                                   encoded_video_keys=["observation.images.front"])
+
+
+def _write_encoded_video(files: lerobot_api.EncodedVideoFiles, frames: int) -> None:
+    import av
+
+    with av.open(str(files.path("observation.images.front")), "w") as out:
+        stream = out.add_stream("h264", 30, options={"g": "1"})
+        stream.width = stream.height = 32
+        stream.pix_fmt = "yuv420p"
+        for i in range(frames):
+            frame = av.VideoFrame.from_ndarray(np.full((32, 32, 3), 40 * i % 256, np.uint8), format="rgb24")
+            frame.pts = i
+            out.mux(stream.encode(frame))
+        out.mux(stream.encode())
+    files.set_stats("observation.images.front", lerobot_api.image_stats(
+        [np.full((32, 32, 3), 40 * i % 256, np.uint8) for i in range(frames)], frames))
+
+
+def test_lerobots_writer_takes_encoded_videos_through_the_encoder_protocol(tmp_path):
+    session = _encoded_video_session(tmp_path / "ds")
     files = session.encoded_videos
     try:
-        with av.open(str(files.path("observation.images.front")), "w") as out:
-            stream = out.add_stream("h264", 30, options={"g": "1"})
-            stream.width = stream.height = 32
-            stream.pix_fmt = "yuv420p"
-            for i in range(3):
-                frame = av.VideoFrame.from_ndarray(np.full((32, 32, 3), 40 * i, np.uint8), format="rgb24")
-                frame.pts = i
-                out.mux(stream.encode(frame))
-            out.mux(stream.encode())
-        files.set_stats("observation.images.front", lerobot_api.image_stats(
-            [np.full((32, 32, 3), 40 * i, np.uint8) for i in range(3)], 3))
+        _write_encoded_video(files, 3)
         for _ in range(3):
             session.add_frame({"observation.images.front": np.zeros((32, 32, 3), np.uint8), "task": "t",
                                "observation.state": np.zeros(7, np.float32), "action": np.zeros(7, np.float32),
@@ -181,6 +190,48 @@ def test_lerobots_writer_takes_encoded_videos_through_the_encoder_protocol(tmp_p
     assert placed.is_file() and not [p for p in (tmp_path / "ds").iterdir() if p.name.startswith("tmp")]
     ds_info = lerobot_api.lerobot_name("lerobot.datasets.io_utils", "load_info")(tmp_path / "ds")
     assert ds_info["features"]["observation.images.front"]["info"]["video.g"] == 1
+
+
+def test_rows_added_in_one_step_are_what_lerobots_add_frame_makes_of_them(tmp_path):
+    import pyarrow.parquet as pq
+
+    frames = 6
+    rng = np.random.default_rng(3)
+    rows = {"observation.state": rng.standard_normal((frames, 7)).astype(np.float32),
+            "action": rng.standard_normal((frames, 7)).astype(np.float32),
+            "observation.ee_pos": rng.standard_normal((frames, 3)).astype(np.float32),
+            "capture_time_ns": rng.integers(0, 2**40, (frames, 3), dtype=np.int64)}
+    image = np.zeros((32, 32, 3), np.uint8)
+    buffers, tables = [], []
+    for name in ("per-row", "one-step"):
+        session = _encoded_video_session(tmp_path / name)
+        try:
+            _write_encoded_video(session.encoded_videos, frames)
+            if name == "per-row":
+                for i in range(frames):
+                    session.add_frame({**{k: v[i] for k, v in rows.items()}, "observation.images.front": image,
+                                       "task": "t"})
+            else:
+                session.add_frames({**{k: v[0] for k, v in rows.items()}, "observation.images.front": image,
+                                    "task": "t"}, {k: v[1:] for k, v in rows.items()}, frames)
+            assert session.encoded_videos.frames_fed == {"observation.images.front": frames}
+            buffer = lerobot_api.attribute(session.writer, "episode_buffer")
+            buffers.append({k: (v if not isinstance(v, list) else [np.asarray(x).tolist() if x is not None else None
+                                                                   for x in v]) for k, v in buffer.items()})
+            session.save_episode()
+        finally:
+            session.finalize()
+        tables.append(pq.read_table(sorted((tmp_path / name / "data").rglob("*.parquet"))[0]))
+    assert buffers[0] == buffers[1]
+    assert tables[0].equals(tables[1])
+    session = _encoded_video_session(tmp_path / "wrong")
+    try:
+        with pytest.raises(ValueError, match="observation.state"):
+            session.add_frames({**{k: v[0] for k, v in rows.items()}, "observation.images.front": image, "task": "t"},
+                               {**{k: v[1:] for k, v in rows.items()},
+                                "observation.state": rows["observation.state"][1:, :3]}, frames)
+    finally:
+        session.finalize()
 
 
 def _episode_columns(features: dict, frames: int, first_index: int = 0) -> dict:

@@ -98,7 +98,7 @@ CONTRACT: dict[str, dict[str, tuple[str, ...] | None]] = {
 # Attributes of lerobot objects (set at run time, so absent from the classes) the product reads.
 INSTANCE_ATTRIBUTES = {
     "LeRobotDatasetMetadata": ("_version", "latest_episode"),
-    "DatasetWriter": ("_streaming_encoder",),
+    "DatasetWriter": ("_streaming_encoder", "episode_buffer"),
     "StreamingVideoEncoder": ("_frame_queues", "_threads", "_dropped_frames", "_video_paths"),
 }
 
@@ -409,6 +409,44 @@ class WriterSession:
 
     def add_frame(self, frame: dict) -> None:
         self.writer.add_frame(frame)
+
+    def add_frames(self, first: dict, rest: dict[str, np.ndarray], count: int) -> None:
+        """`count` rows in one step, for a session whose videos are encoded files: `first` is the first
+        row as :meth:`add_frame` takes it (lerobot checks it and begins the episode), `rest` maps each of
+        its non-video features to an array of the other rows (count - 1 x shape) of that row's dtype and
+        shape. They go into lerobot's episode buffer as its add_frame puts them there; its per-row checks
+        are left out, since one array has one dtype and shape."""
+        files = self.encoded_videos
+        if files is None:
+            raise RuntimeError("add_frames is for sessions whose videos are encoded files")
+        features = self.meta.features
+        more = count - 1
+        wanted = [k for k in first if k != "task" and features.get(k, {}).get("dtype") != "video"]
+        if more > 0:
+            if sorted(rest) != sorted(wanted):
+                raise ValueError(f"rows for {sorted(wanted)} expected, got {sorted(rest)}")
+            for key in wanted:
+                row = np.asarray(first[key])
+                if rest[key].shape != (more, *row.shape) or rest[key].dtype != row.dtype:
+                    raise ValueError(f"{key}: {more} rows of {row.shape} {row.dtype} expected, "
+                                     f"got {rest[key].shape} {rest[key].dtype}")
+        task = first["task"]
+        self.writer.add_frame(dict(first))
+        if more <= 0:
+            return
+        buffer = attribute(self.writer, "episode_buffer")
+        start = buffer["size"]
+        fps = self.meta.fps
+        buffer["frame_index"].extend(range(start, start + more))
+        buffer["timestamp"].extend(i / fps for i in range(start, start + more))  # add_frame's own expression
+        buffer["task"].extend([task] * more)
+        for key, ft in features.items():
+            if ft["dtype"] == "video":
+                buffer[key].extend([None] * more)  # what add_frame appends for a camera fed to the encoder
+                files.frames_fed[key] += more
+            elif key in rest:
+                buffer[key].extend(rest[key])  # one row (a view) each, as add_frame appends them
+        buffer["size"] += more
 
     def save_episode(self) -> None:
         self.writer.save_episode()

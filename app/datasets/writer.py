@@ -256,6 +256,26 @@ class EpisodeDatasetWriter:
                 self._writeback = PeriodicWriteback(self._ds.encoding_video_paths).start()
         self._frames += 1
 
+    def add_frames(self, columns: dict[str, np.ndarray], task: str) -> None:
+        """Append rows given as columns in one step: each feature (no timestamp/frame_index, no video)
+        as an array of rows x its shape, of its dtype. For a session taking encoded videos, whose rows
+        are all known at once (the standardized copy); the result is that of add_frame per row."""
+        if self._ds is None:
+            raise RuntimeError("no open session: call open() first")
+        if self._ds.encoded_videos is None:
+            raise RuntimeError("add_frames is for sessions that take their videos as encoded files")
+        counts = {len(v) for v in columns.values()}
+        if len(counts) != 1:
+            raise ValueError(f"columns of different lengths: { {k: len(v) for k, v in columns.items()} }")
+        count = counts.pop()
+        if count == 0:
+            return
+        first = {k: v[0] for k, v in columns.items()}
+        first["task"] = task
+        first.update(self._image_placeholders())
+        self._ds.add_frames(first, {k: v[1:] for k, v in columns.items()}, count)
+        self._frames += count
+
     def _image_placeholders(self) -> dict:
         """Zero-cost images of each camera's shape: what lerobot's frame check wants in place of
         the images of an episode whose videos are files (its encoder stand-in ignores them)."""

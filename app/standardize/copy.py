@@ -180,6 +180,15 @@ def _scalar_frame(episode: EpisodeData, i: int, scalar_keys: list[str], features
     return frame
 
 
+def _kept_columns(episode: EpisodeData, indices: np.ndarray, scalar_keys: list[str], features: dict) -> dict:
+    """The kept rows of every non-video feature, each as rows x the feature's shape (as _scalar_frame
+    gives one row), and the source row indices."""
+    columns = {k: np.asarray(episode.columns[k][indices], dtype=features[k]["dtype"]).reshape(
+        len(indices), *tuple(features[k]["shape"])) for k in scalar_keys}
+    columns[SOURCE_FRAME_INDEX_KEY] = np.asarray(indices, dtype=np.int64).reshape(len(indices), 1)
+    return columns
+
+
 def _copy_packets(episode: EpisodeData, indices: np.ndarray, writer: EpisodeDatasetWriter, progress,
                   info: dict) -> SavedEpisode:
     """The kept frames' compressed packets copied into the writer's video files, each camera in a
@@ -209,8 +218,7 @@ def _copy_packets(episode: EpisodeData, indices: np.ndarray, writer: EpisodeData
     scalar_keys = [k for k, ft in features.items() if ft["dtype"] != "video"]
     with ThreadPoolExecutor(max_workers=max(1, len(keys)), thread_name_prefix="packet-copy") as pool:
         copies = {key: pool.submit(copy_camera, key) for key in keys}
-        for i in indices:
-            writer.add_frame(_scalar_frame(episode, int(i), scalar_keys, features))
+        writer.add_frames(_kept_columns(episode, indices, scalar_keys, features), episode.task)
         for n, (key, copied) in enumerate(copies.items()):
             try:
                 written, stats = copied.result()
