@@ -168,7 +168,7 @@ class Session:
             cfg.raw_dir, fps=cfg.fps, features=self.features, robot_type=ROBOT_TYPE,
             vcodec=cfg.dataset.video_codec, encoder_threads=cfg.dataset.encoder_threads,
             crf=cfg.dataset.crf, preset=cfg.dataset.video_preset, gop=cfg.dataset.gop,
-            on_outcome=self._outcomes.put,
+            on_outcome=self._on_recorder_outcome,
             # Image stats of a remuxed copy without decoding; a re-encoded copy gets them from its encoder.
             log_frame_histograms=self._standardized_copies and cfg.dataset.gop == 1)
         self.recorder.start()
@@ -652,6 +652,16 @@ class Session:
         self._say(f"{cleared} cleared: the follower is enabled and holds; engage to continue")
 
     # ------------------------------------------------------------------ results from other threads
+    def _on_recorder_outcome(self, outcome: EpisodeOutcome) -> None:
+        """Called in the recorder thread as an episode ends. A saved episode's standardized copy is
+        asked for now, not at the next tick, and its timing file is written here: it is fsync'd, which
+        has no place in the control tick. The tick sees the outcome after both."""
+        if outcome.kind == OutcomeKind.SAVED:
+            if self.copier is not None:
+                self.copier.request_sync()
+            self._write_timing(outcome)
+        self._outcomes.put(outcome)
+
     def _drain_outcomes(self) -> None:
         while True:
             try:
@@ -674,9 +684,6 @@ class Session:
                 self._say(f"episode {record.number} saved as index {outcome.episode_index} "
                           f"({outcome.length} frames, {outcome.save_latency_s:.2f} s)",
                           kind=EventKind.EPISODE, data=record.view().to_wire())
-                self._write_timing(outcome)
-                if self.copier is not None:
-                    self.copier.request_sync()
                 for callback in self._on_saved_callbacks:
                     callback(record)
             elif outcome.kind == OutcomeKind.FAILED:
