@@ -403,3 +403,45 @@ def test_video_frames_are_counted_in_a_window_of_a_file_and_in_a_whole_file(tmp_
     assert count_video_frames(path, 0.5, 1.0, FPS) == 15
     assert count_video_frames(path, 0.2, 0.9, FPS) == 21
     assert count_video_frames(path, 0.0, 1.2, FPS) == 30  # a window longer than the file: its frames
+
+
+def _episodes_file(root, file_index: int, episodes: list[int], length: int):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = root / "meta" / "episodes" / "chunk-000" / f"file-{file_index:03d}.parquet"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    table = pa.table({"episode_index": episodes, "length": [length] * len(episodes),
+                      "tasks": [["t"]] * len(episodes), "stats/x/mean": [[0.0]] * len(episodes)})
+    tmp = path.with_name(path.name + ".tmp")
+    pq.write_table(table, tmp)
+    os.replace(tmp, path)  # as the writer and the merge put them: a new file, never rewritten
+    return path
+
+
+def test_episode_rows_read_again_come_from_the_files_as_they_are_now(tmp_path):
+    from app.datasets.layout import committed_episodes
+
+    root = tmp_path / "ds"
+    _episodes_file(root, 0, [0], 10)
+    second = _episodes_file(root, 1, [1], 11)
+    rows = committed_episodes(root)
+    assert [(r["episode_index"], r["length"], r["tasks"]) for r in rows] == [(0, 10, ["t"]), (1, 11, ["t"])]
+    assert "stats/x/mean" not in rows[0]
+    rows[0]["tasks"].append("changed by a caller")
+    rows[0]["length"] = -1
+    assert [(r["length"], r["tasks"]) for r in committed_episodes(root)] == [(10, ["t"]), (11, ["t"])]
+
+    # A merge replaces the first file and deletes the second: the rows are the merged file's.
+    _episodes_file(root, 0, [0, 1], 12)
+    second.unlink()
+    rows = committed_episodes(root)
+    assert [(r["episode_index"], r["length"], r["_meta_file"].name) for r in rows] == [
+        (0, 12, "file-000.parquet"), (1, 12, "file-000.parquet")]
+
+    # A file without its footer yet (a session still writing) is not taken, and is once it is finished.
+    unfinished = root / "meta" / "episodes" / "chunk-000" / "file-001.parquet"
+    unfinished.write_bytes(b"PAR1" + b"\0" * 64)
+    assert [r["episode_index"] for r in committed_episodes(root)] == [0, 1]
+    _episodes_file(root, 1, [2], 13)
+    assert [(r["episode_index"], r["length"]) for r in committed_episodes(root)] == [(0, 12), (1, 12), (2, 13)]

@@ -7,6 +7,7 @@ data files, video windows and frames.
 from __future__ import annotations
 
 import json
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -39,30 +40,83 @@ def read_info(root: Path) -> dict:
     return json.loads((Path(root) / INFO_PATH).read_text(encoding="utf-8"))
 
 
+class _EpisodeFileCache:
+    """The rows (without stats columns) of meta/episodes files read before, by file identity.
+
+    Every reader of the metadata (the copy worker before each copy, the recorder at each open) reads
+    all of a dataset's episodes files, and each costs a few ms for its wide footer; a session's
+    files only accumulate until the writer merges them. A finished file is never written again: it
+    is replaced (a new inode) or deleted, so inode, size and mtime identify its content. Unreadable
+    files are not cached: an unfinished session's file may be finished later.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._tables: dict[Path, tuple[tuple[int, int, int], pa.Table]] = {}
+
+    def table(self, path: Path) -> pa.Table:
+        """The file's table (pyarrow tables are immutable: callers share it)."""
+        st = path.stat()
+        identity = (st.st_ino, st.st_size, st.st_mtime_ns)
+        with self._lock:
+            cached = self._tables.get(path)
+        if cached is not None and cached[0] == identity:
+            return cached[1]
+        table = _read_episode_file(path, with_stats=False)
+        with self._lock:
+            self._tables[path] = (identity, table)
+        return table
+
+    def keep_only(self, episodes_dir: Path, present: list[Path]) -> None:
+        """Forget the files of `episodes_dir` that are gone (merged, rolled back)."""
+        keep = set(present)
+        with self._lock:
+            for path in [p for p in self._tables if p.parent.parent == episodes_dir and p not in keep]:
+                del self._tables[path]
+
+
+_EPISODE_FILES = _EpisodeFileCache()
+
+
+def episode_file_table(path: Path) -> pa.Table:
+    """One meta/episodes file's table without its stats columns (cached; raises if unreadable)."""
+    return _EPISODE_FILES.table(path)
+
+
+def _read_episode_file(path: Path, with_stats: bool) -> pa.Table:
+    parquet = pq.ParquetFile(path)
+    names = parquet.schema_arrow.names
+    return parquet.read(columns=names if with_stats else [c for c in names if not c.startswith("stats/")])
+
+
 def read_episode_rows(root: Path, with_stats: bool) -> tuple[list[dict], list[Path], list[Path], list[Path]]:
     """Rows of the live meta/episodes files, by episode index.
 
     Returns (rows, live files, unreadable files, superseded files). Unreadable: no footer, the
     commit record of a session that did not finish. Superseded: every row is also in a
-    bigger file, which is what a crash in the middle of compaction leaves.
+    bigger file, which is what a crash in the middle of compaction leaves. Without stats, the rows
+    of files read before come from a cache (see :class:`_EpisodeFileCache`).
     """
-    tables: dict[Path, pa.Table] = {}
+    file_rows: dict[Path, list[dict]] = {}
     unreadable: list[Path] = []
-    for path in episode_files_in_order(root):
+    files = episode_files_in_order(root)
+    _EPISODE_FILES.keep_only(Path(root) / EPISODES_DIR, files)
+    for path in files:
         try:
-            names = pq.read_schema(path).names
-            columns = names if with_stats else [c for c in names if not c.startswith("stats/")]
-            tables[path] = pq.read_table(path, columns=columns)
+            if with_stats:
+                file_rows[path] = _read_episode_file(path, with_stats=True).to_pylist()
+            else:
+                file_rows[path] = episode_file_table(path).to_pylist()
         except Exception:
             unreadable.append(path)
-    indices = {p: set(t.column("episode_index").to_pylist()) for p, t in tables.items()}
+    indices = {p: {row["episode_index"] for row in rows} for p, rows in file_rows.items()}
     superseded = []
     if sum(map(len, indices.values())) != len(set().union(*indices.values())):
-        superseded = [p for p in tables if any(indices[p] < indices[q] for q in tables)]
+        superseded = [p for p in file_rows if any(indices[p] < indices[q] for q in file_rows)]
     rows: list[dict] = []
-    live = [p for p in tables if p not in superseded]
+    live = [p for p in file_rows if p not in superseded]
     for path in live:
-        for row in tables[path].to_pylist():
+        for row in file_rows[path]:
             row["_meta_file"] = path
             rows.append(row)
     rows.sort(key=lambda r: r["episode_index"])
@@ -170,8 +224,7 @@ def chunk_file_key(path: Path) -> tuple[int, int]:
 def newest_episode_rows(root: Path) -> pa.Table:
     for path in reversed(episode_files_in_order(root)):
         try:
-            columns = [c for c in pq.read_schema(path).names if not c.startswith("stats/")]
-            return pq.read_table(path, columns=columns).sort_by("episode_index")
+            return episode_file_table(path).sort_by("episode_index")
         except Exception:
             continue  # an unfinished session's file; repair removes it
     raise DatasetIntegrityError(f"{root}: no readable meta/episodes file")

@@ -36,6 +36,7 @@ from app.datasets.layout import (
     VIDEOS_DIR,
     chunk_file_key,
     data_file_path,
+    episode_file_table,
     episode_files_in_order,
     read_episode_rows,
     read_info,
@@ -389,7 +390,7 @@ def small_trailing_episode_files(root: Path) -> list[Path]:
     tail: list[Path] = []
     for path in reversed(episode_files_in_order(root)):
         try:
-            rows = pq.read_metadata(path).num_rows
+            rows = episode_file_table(path).num_rows
         except Exception:
             break
         if rows >= COMPACT_AFTER_FILES:
