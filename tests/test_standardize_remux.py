@@ -267,9 +267,9 @@ def test_a_gop_2_window_is_refused_packet_by_packet(tmp_path):
     assert not (tmp_path / "c.mp4").exists()
 
 
-def test_an_episodes_own_all_intra_file_is_copied_by_seeking_to_the_kept_frames(remuxed, tmp_path, monkeypatch):
-    """The file's index vouches for the window (every frame a keyframe, the frame count), so the
-    packets in between are never read."""
+def test_an_episodes_own_all_intra_file_is_copied_from_the_kept_frames_bytes(remuxed, tmp_path, monkeypatch):
+    """The file's sample table vouches for the window (every frame a keyframe lasting one frame, the
+    frame count), so only the kept frames' bytes are read, and no packet is demuxed."""
     import app.datasets.video as video
 
     raw, _, _ = remuxed
@@ -290,9 +290,9 @@ def test_an_episodes_own_all_intra_file_is_copied_by_seeking_to_the_kept_frames(
 
 
 def test_a_frame_away_from_its_time_sends_the_copy_back_to_reading_every_packet(tmp_path):
-    """A whole all-intra file whose frame 20 is stored two thirds of a frame late: seeking by time
-    cannot vouch for it, so the packets are read in order from the start, and the copy is still
-    each kept frame's own packet."""
+    """A whole all-intra file whose frame 20 is stored two thirds of a frame late: its sample table
+    cannot vouch for frame k being sample k, so the packets are read in order from the start, and the
+    copy is still each kept frame's own packet."""
     from fractions import Fraction
 
     src = tmp_path / "late_frame.mp4"

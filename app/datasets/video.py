@@ -7,6 +7,7 @@ new timestamps: no decoding, no second lossy generation, pixels identical to the
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Collection, Iterator, Sequence
 from fractions import Fraction
 from pathlib import Path
@@ -15,7 +16,7 @@ import av
 import numpy as np
 
 from app.datasets.errors import DatasetError, DatasetIntegrityError
-from app.datasets.mp4_index import video_track_index
+from app.datasets.mp4_index import video_sample_table, video_track_index
 
 
 class NotAllIntraError(DatasetError):
@@ -60,43 +61,35 @@ def whole_file_frames(stream, from_s: float, to_s: float, fps: float) -> int | N
     return None
 
 
-# Kept frames at most this far apart are reached by reading on rather than by seeking.
-_READ_THROUGH_FRAMES = 4
-
-
-def _kept_packets_from_the_index(src: Path, container, stream, from_s: float, to_s: float, fps: float,
-                                 keep: np.ndarray, window_frames: int) -> list[av.Packet] | None:
-    """The kept frames' packets, reached by seeking, when the file's index vouches for the window:
-    the window is the whole file, its index counts `window_frames` frames and lists every one as a
-    keyframe (so each frame is one packet at its own time). Each packet is checked to be a keyframe
-    at its frame's time. None when any of that does not hold (the packets are then read in order)."""
-    index = video_track_index(src)
-    if index is None or not index.all_intra or index.samples != window_frames:
+def _kept_packets_from_the_table(src: Path, stream, from_s: float, to_s: float, fps: float, keep: np.ndarray,
+                                 window_frames: int) -> Iterator[av.Packet] | None:
+    """The kept frames' packets read straight from the file's bytes, when its sample table vouches for
+    the window: the window is the whole file, the table lists `window_frames` samples, every one a
+    sync sample lasting one frame (1 / fps), each shown in decoding order (no composition offsets), so
+    sample k is frame k. None when any of that does not hold (the packets are then demuxed in order)."""
+    if len(keep) and (keep[0] < 0 or keep[-1] >= window_frames or np.any(np.diff(keep) <= 0)):
+        return None  # not positions of the window in order: the in-order path tells what is wrong
+    table = video_sample_table(src)
+    if table is None or not table.all_intra or table.samples != window_frames:
         return None
     if whole_file_frames(stream, from_s, to_s, fps) != window_frames:
         return None
-    half = 0.5 / fps
-    seconds_per_tick = float(stream.time_base)
-    packets: list[av.Packet] = []
-    position = -1  # of the packet `demuxed` gave last
-    demuxed = None
-    for wanted in keep.tolist():
-        if demuxed is None or not 0 < wanted - position <= _READ_THROUGH_FRAMES:
-            # The keyframe at or before a quarter frame past the frame's time: the frame itself.
-            container.seek(int((from_s + (wanted + 0.25) / fps) / seconds_per_tick), stream=stream, backward=True)
-            demuxed = (p for p in container.demux(stream) if p.pts is not None and p.size > 0)
-            position = wanted - 1
-        packet = None
-        while position < wanted:
-            packet = next(demuxed, None)
-            if packet is None:
-                return None
-            position += 1
-        t = packet.pts * seconds_per_tick
-        if not packet.is_keyframe or abs(t - (from_s + wanted / fps)) >= half:
-            return None
-        packets.append(packet)
-    return packets
+    # The last sample's duration only ends the file, which whole_file_frames has checked.
+    if np.any(table.durations[:-1] * fps != table.timescale) or np.any(table.composition_offsets):
+        return None
+    return _read_samples(src, table.offsets[keep], table.sizes[keep])
+
+
+def _read_samples(src: Path, offsets: np.ndarray, sizes: np.ndarray) -> Iterator[av.Packet]:
+    with open(src, "rb", buffering=0) as f:
+        fd = f.fileno()
+        for offset, size in zip(offsets.tolist(), sizes.tolist(), strict=True):
+            data = os.pread(fd, size, offset)
+            if len(data) != size:
+                raise DatasetIntegrityError(f"{src}: the sample at byte {offset} is cut short")
+            packet = av.Packet(data)
+            packet.is_keyframe = True  # the table lists it as a sync sample
+            yield packet
 
 
 def _kept_packets_in_order(src: Path, container, stream, from_s: float, to_s: float, fps: float,
@@ -132,8 +125,9 @@ def copy_frame_packets(src: Path, from_s: float, to_s: float, fps: int, keep: np
     decoders read it as they read the source. Returns the number of packets written. Raises
     NotAllIntraError when a frame of the window is not a keyframe (nothing usable is left at `dst`),
     DatasetIntegrityError when the window holds other than `window_frames` frames. When the window is
-    a whole MP4 whose index lists every frame as a keyframe (each episode's own file, recorded all-intra),
-    only the kept frames' packets are read; otherwise every packet of the window is.
+    a whole MP4 whose sample table lists every frame as a keyframe (each episode's own file, recorded
+    all-intra), only the kept frames' bytes are read, at the places the table gives; otherwise every
+    packet of the window is demuxed.
 
     `decode`: frames of the copy (positions j, not source positions) decoded from their packets on
     the way, each passed to `on_frame` as RGB (H x W x 3 uint8), in order: the copy's image stats
@@ -154,7 +148,7 @@ def copy_frame_packets(src: Path, from_s: float, to_s: float, fps: int, keep: np
                 # One frame at a time, each on its own: the decoder's slice threads only add overhead
                 # (0.86 against 0.56 ms a 640x480 frame), and each camera has a thread of its own.
                 stream.codec_context.thread_count = 1
-            kept = _kept_packets_from_the_index(src, source, stream, from_s, to_s, fps, keep, window_frames)
+            kept = _kept_packets_from_the_table(src, stream, from_s, to_s, fps, keep, window_frames)
             if kept is None:
                 kept = _kept_packets_in_order(src, source, stream, from_s, to_s, fps, keep, window_frames)
             for packet in kept:
