@@ -114,7 +114,7 @@ class SampleTable:
 
 def _full_box_entries(moov: bytes, box: tuple[int, int], fmt: str, fields: int) -> np.ndarray:
     """The entry table of a full box laid out as version+flags (4), entry count (4), entries of
-    `fields` big-endian values of `fmt` ('u4' or 'u8'): entries x fields, int64."""
+    `fields` big-endian values of `fmt` ('u4', 'i4' or 'u8'): entries x fields, int64."""
     (count,) = struct.unpack_from(">I", moov, box[0] + 4)
     itemsize = int(fmt[1])
     start, end = box[0] + 8, box[0] + 8 + count * fields * itemsize
@@ -235,8 +235,9 @@ def video_sample_table(path: str | Path) -> SampleTable | None:
             return None
         durations = _runs(_full_box_entries(moov, stts, "u4", 2), samples)
         ctts = _child(moov, *stbl, b"ctts")
-        composition = (_runs(_full_box_entries(moov, ctts, "u4", 2), samples) if ctts is not None
-                       else np.zeros(samples, dtype=np.int64))
+        # ctts version 1 offsets are signed
+        composition = (_runs(_full_box_entries(moov, ctts, "i4" if moov[ctts[0]] == 1 else "u4", 2), samples)
+                       if ctts is not None else np.zeros(samples, dtype=np.int64))
         return SampleTable(offsets, sizes, durations, composition, sync, timescale)
     except (OSError, ValueError, struct.error):
         return None
