@@ -655,12 +655,14 @@ class Session:
     def _on_recorder_outcome(self, outcome: EpisodeOutcome) -> None:
         """Called in the recorder thread as an episode ends. A saved episode's standardized copy is
         asked for now, not at the next tick, and its timing file is written here: it is fsync'd, which
-        has no place in the control tick. The tick sees the outcome after both."""
-        if outcome.kind == OutcomeKind.SAVED:
-            if self.copier is not None:
-                self.copier.request_sync()
-            self._write_timing(outcome)
-        self._outcomes.put(outcome)
+        has no place in the control tick. The tick sees the outcome after both, whatever they raise."""
+        try:
+            if outcome.kind == OutcomeKind.SAVED:
+                if self.copier is not None:
+                    self.copier.request_sync()
+                self._write_timing(outcome)
+        finally:
+            self._outcomes.put(outcome)
 
     def _drain_outcomes(self) -> None:
         while True:
