@@ -9,6 +9,8 @@ HF datasets) is not the operator's concern. Logs read ``time LEVEL logger: messa
 from __future__ import annotations
 
 import logging
+import multiprocessing
+import multiprocessing.context
 import os
 
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
@@ -36,6 +38,24 @@ def configure_process(log_level: int | None = logging.INFO, *, media: bool = Tru
     from app.datasets.lerobot_api import quiet_torchcodec_warning
 
     quiet_torchcodec_warning()
+
+
+# What a process that writes datasets runs, imported once by the dataset workers' fork server.
+DATASET_WORKER_MODULES = ("app.fork_server_preload", "app.datasets.writer", "app.standardize.copy",
+                          "app.standardize.executors", "app.standardize.worker")
+
+
+def dataset_worker_context() -> multiprocessing.context.BaseContext:
+    """The multiprocessing context of the processes that write datasets (the copy worker, offline
+    pool workers). A fork server: one fresh process imports lerobot's dataset stack and the
+    copy's modules (torch, HF datasets: about 5 s of CPU) once, and every worker is forked from
+    it, so a pool of N workers imports once, not N times, and shares those pages. The server
+    is started from this process's environment and sys.path and has no threads, so forking
+    from it is safe; a worker's parent is the server, which ignores SIGTERM and exits when this
+    process does (app/fork_server_preload.py)."""
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(list(DATASET_WORKER_MODULES))
+    return context
 
 
 def quiet_ffmpeg() -> None:

@@ -697,7 +697,9 @@ class DaemonUnderTest:
         daemon_pid = self.daemon.pid
         children = direct_children(daemon_pid)
         sim_rig = next((pid for pid in children if b"sim-rig" in _cmdline(pid)), None)
-        workers = [pid for pid in children if pid != sim_rig]
+        # The copy worker is forked from the daemon's dataset-worker fork server (app.startup).
+        fork_server = next((pid for pid in children if b"multiprocessing.forkserver" in _cmdline(pid)), None)
+        workers = direct_children(fork_server) if fork_server is not None else []
         return {"daemon": daemon_pid, "copy worker": workers[0] if workers else None, "sim-rig": sim_rig,
                 "tui": self.tui.proc.pid if self.tui is not None else None}
 

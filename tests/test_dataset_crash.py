@@ -6,14 +6,13 @@ then runs repair and checks: every finished episode loads offline, info/stats/ta
 with meta/episodes, no file is left that no episode references, and the next session
 resumes and saves.
 
-Children are forked from a forkserver that has lerobot preloaded, so each one costs
-milliseconds instead of a fresh torch import.
+Children are forked from the dataset workers' fork server (lerobot preloaded), as the copy
+worker is, so each one costs milliseconds instead of a fresh torch import.
 """
 
 from __future__ import annotations
 
 import json
-import multiprocessing
 import os
 import random
 import shutil
@@ -40,6 +39,7 @@ from app.standardize.copy import (
     standardize_episode,
 )
 from app.standardize.selectors import every_nth_selector
+from app.startup import dataset_worker_context
 
 FPS = 30
 H, W = 48, 64
@@ -165,9 +165,7 @@ def child_record_forever(root: str) -> None:
 
 @pytest.fixture(scope="module")
 def forkserver():
-    ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(["lerobot.datasets", "app.datasets.writer", "app.standardize.copy"])
-    return ctx
+    return dataset_worker_context()
 
 
 def run_child(ctx, target, *args, timeout_s: float = 60.0, kill_when=None, then_s: float = 0.0) -> int:

@@ -229,3 +229,43 @@ for mode in KEYFRAME_MODES:
     assert all(getattr(kernel, name).signatures for name in used), mode
 """
     subprocess.run([sys.executable, "-c", script], cwd=Path(__file__).resolve().parents[1], check=True, timeout=120)
+
+
+def test_dataset_workers_start_with_the_dataset_stack_already_imported():
+    import importlib.util
+
+    from process_probes import put_loaded_modules
+
+    from app.startup import DATASET_WORKER_MODULES, dataset_worker_context
+
+    for name in DATASET_WORKER_MODULES:  # the fork server skips a preload that fails to import, silently
+        assert importlib.util.find_spec(name) is not None, name
+    names = [*DATASET_WORKER_MODULES, "lerobot.datasets.lerobot_dataset", "torch"]
+    context = dataset_worker_context()
+    loaded = context.Queue()
+    child = context.Process(target=put_loaded_modules, args=(loaded, names))
+    child.start()
+    try:
+        assert loaded.get(timeout=120) == names
+    finally:
+        child.join(30)
+    assert child.exitcode == 0
+
+
+def test_a_copy_worker_that_cannot_start_says_so_and_stops_cleanly(tmp_path, monkeypatch):
+    from app.config import load_config
+    from app.standardize.worker import StandardizedCopyWorker
+
+    worker = StandardizedCopyWorker(tmp_path / "raw", tmp_path / "isr", load_config().isr, vcodec="h264",
+                                    encoder_threads=1, crf=23, gripper_max_m=0.07)
+
+    def fork_server_gone():
+        raise EOFError("unexpected EOF")
+
+    monkeypatch.setattr(worker._process, "start", fork_server_gone)
+    worker.start()
+    worker._starter.join(10)
+    assert not worker.alive
+    assert len(worker.errors) == 1 and "the copy worker did not start (EOFError" in worker.errors[0]
+    worker.request_sync()
+    worker.stop()  # returns at once: there is no process to wait for

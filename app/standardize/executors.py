@@ -16,9 +16,9 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import logging
-import multiprocessing as mp
 import os
 import shutil
+import signal
 import socket
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
@@ -27,7 +27,7 @@ from pathlib import Path
 from app.datasets.layout import INFO_PATH
 from app.standardize.copy import StandardizedEpisode, standardize_episode
 from app.standardize.errors import StagingNotSharedError
-from app.startup import configure_process
+from app.startup import configure_process, dataset_worker_context
 
 logger = logging.getLogger(__name__)
 
@@ -153,7 +153,6 @@ def _set_parent_death_signal() -> None:
     """Linux: a pool worker dies with the parent, so a killed run leaves no writer behind."""
     try:
         import ctypes
-        import signal
 
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
         libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
@@ -161,21 +160,28 @@ def _set_parent_death_signal() -> None:
         pass
 
 
-def _pool_worker_init(parent_pid: int) -> None:
+def _pool_worker_init(run_pid: int) -> None:
+    # The fork server ignores SIGTERM (app/fork_server_preload.py); a pool worker is ended by it, as
+    # the pool does when it breaks.
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    # The worker's parent is the fork server, which exits when the run does: then the signal fires.
     _set_parent_death_signal()
-    if os.getppid() != parent_pid:  # the parent died before the signal was armed
+    try:
+        os.kill(run_pid, 0)
+    except ProcessLookupError:  # the run died before the signal was armed
         os._exit(1)
     configure_process(log_level=None)  # the workers' own logging stays as the pool left it
 
 
 class ProcessPoolEpisodeExecutor(EpisodeExecutor):
-    """`workers` spawned processes on this machine, each building one episode at a time."""
+    """`workers` processes on this machine (forked from the dataset workers' fork server), each
+    building one episode at a time."""
 
     name = "pool"
 
     def __init__(self, workers: int) -> None:
         self.workers = max(1, int(workers))
-        self._pool = cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"),
+        self._pool = cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=dataset_worker_context(),
                                             initializer=_pool_worker_init, initargs=(os.getpid(),))
         self._running: dict[cf.Future, StagingJob] = {}
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from app.config import ISRSettings
 from app.datasets import lerobot_api
-from app.startup import configure_process
+from app.startup import configure_process, dataset_worker_context
 
 log = logging.getLogger(__name__)
 
@@ -63,13 +63,15 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
     selector = isr_selector(isr, gripper_max_m=gripper_max_m)
     warm_up_isr(isr)
     writer_kwargs = {"encoder_threads": encoder_threads, "crf": crf, "preset": preset}
-    parent = os.getppid()
+    # The recording process (not the fork server this process was forked from, which a SIGTERM to
+    # the process group stops at once): gone when its end of the start-up connection closes.
+    recording_process = mp.parent_process()
     prepared = False  # the copy repaired and meta/isr.json checked, by this process, with no error since
     while True:
         try:
             msg = requests.get(timeout=1.0)
         except queue.Empty:
-            if os.getppid() != parent:
+            if recording_process is not None and not recording_process.is_alive():
                 return  # the recording process is gone; its next start completes what is pending
             continue
         except (EOFError, OSError):
@@ -140,11 +142,12 @@ def isr_selector(isr: ISRSettings, *, gripper_max_m: float):
 
 
 class StandardizedCopyWorker:
-    """Front end in the recording process; the work happens in a spawned child process."""
+    """Front end in the recording process; the work happens in a child process (forked from the
+    dataset workers' fork server)."""
 
     def __init__(self, raw_dir: Path, isr_dir: Path, isr: ISRSettings, *, vcodec: str,
                  encoder_threads: int, crf: int, gripper_max_m: float, preset: str | None = None):
-        ctx = mp.get_context("spawn")
+        ctx = dataset_worker_context()
         self._requests = ctx.Queue()
         self._events = ctx.Queue()
         self._process = ctx.Process(
@@ -157,9 +160,20 @@ class StandardizedCopyWorker:
         self.errors: list[str] = []
         self.completed: list[CompletedCopy] = []
         self._outstanding = 0  # sync requests not yet answered by an "idle" event
+        self._starter: threading.Thread | None = None
 
     def start(self) -> None:
-        self._process.start()
+        # Starting waits for the fork server to import the dataset stack (seconds, the first time in
+        # a process): off the caller's thread, so the recording process goes on opening meanwhile.
+        self._starter = threading.Thread(target=self._start_process, name="isr-copy-start", daemon=True)
+        self._starter.start()
+
+    def _start_process(self) -> None:
+        try:
+            self._process.start()
+        except Exception as exc:  # noqa: BLE001 - said by the session; nothing is lost
+            self.errors.append(f"the copy worker did not start ({type(exc).__name__}: {exc}); the pending "
+                               "copies are written at the next start")
 
     def request_sync(self) -> None:
         with self._lock:
@@ -198,11 +212,16 @@ class StandardizedCopyWorker:
 
     @property
     def alive(self) -> bool:
-        return self._process.is_alive()
+        starting = self._starter is not None and self._starter.is_alive()
+        return starting or self._process.is_alive()
 
     def stop(self, *, wait: bool = True, timeout: float | None = None) -> None:
         """With ``wait`` the pending copies finish first (the application never exits with one pending)."""
         self._requests.put(_STOP)
+        if self._starter is not None:
+            self._starter.join()
+        if self._process.pid is None:  # never started: the fork server could not start it
+            return
         if wait:
             self._process.join(timeout)
         if self._process.is_alive():
