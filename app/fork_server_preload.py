@@ -1,16 +1,22 @@
 """The start-up of the dataset workers' fork server (app.startup.dataset_worker_context), run by
-importing this module in that server only: the process start-up, then lerobot's dataset stack,
-so every worker forked from the server starts with them loaded.
+importing this module in that server only: the process start-up, then lerobot's dataset stack and
+the workers' modules, so every worker forked from the server starts with them loaded.
 
 The server ignores SIGTERM, as the copy worker does: systemd's stop signal reaches the whole
 process group, and the process that started the server decides when its workers stop. The
 server exits when that process does (multiprocessing closes its end of the server's pipe)."""
 
+import gc
+import importlib
 import signal
 
-from app.datasets import lerobot_api
-from app.startup import configure_process
+from app.startup import DATASET_WORKER_MODULES, configure_process
 
 signal.signal(signal.SIGTERM, signal.SIG_IGN)
 configure_process(log_level=None)
-lerobot_api.import_dataset_stack()
+for name in DATASET_WORKER_MODULES:
+    importlib.import_module(name)
+# What is imported is never freed: out of the collector's sight, a full collection in a worker does
+# not walk it (about 0.2 s for this heap) nor copy its pages, which the workers share with the server.
+gc.collect()
+gc.freeze()

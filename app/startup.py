@@ -41,7 +41,7 @@ def configure_process(log_level: int | None = logging.INFO, *, media: bool = Tru
 
 
 # What a process that writes datasets runs, imported once by the dataset workers' fork server.
-DATASET_WORKER_MODULES = ("app.fork_server_preload", "app.datasets.writer", "app.standardize.copy",
+DATASET_WORKER_MODULES = ("lerobot.datasets.lerobot_dataset", "app.datasets.writer", "app.standardize.copy",
                           "app.standardize.executors", "app.standardize.worker")
 
 
@@ -54,7 +54,7 @@ def dataset_worker_context() -> multiprocessing.context.BaseContext:
     from it is safe; a worker's parent is the server, which ignores SIGTERM and exits when this
     process does (app/fork_server_preload.py)."""
     context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload(list(DATASET_WORKER_MODULES))
+    context.set_forkserver_preload(["app.fork_server_preload"])
     return context
 
 

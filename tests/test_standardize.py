@@ -238,9 +238,9 @@ def test_dataset_workers_start_with_the_dataset_stack_already_imported():
 
     from app.startup import DATASET_WORKER_MODULES, dataset_worker_context
 
-    for name in DATASET_WORKER_MODULES:  # the fork server skips a preload that fails to import, silently
-        assert importlib.util.find_spec(name) is not None, name
-    names = [*DATASET_WORKER_MODULES, "lerobot.datasets.lerobot_dataset", "torch"]
+    # The fork server skips a preload that fails to import, silently.
+    assert importlib.util.find_spec("app.fork_server_preload") is not None
+    names = [*DATASET_WORKER_MODULES, "torch"]
     context = dataset_worker_context()
     loaded = context.Queue()
     child = context.Process(target=put_loaded_modules, args=(loaded, names))

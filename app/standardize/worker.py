@@ -8,6 +8,7 @@ at a lower CPU priority so the 30 Hz control tick keeps its deadlines on a small
 
 from __future__ import annotations
 
+import gc
 import logging
 import multiprocessing as mp
 import os
@@ -62,6 +63,10 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
 
     selector = isr_selector(isr, gripper_max_m=gripper_max_m)
     warm_up_isr(isr)
+    # Out of the collector's sight, what start-up made (spawned or forked): a full collection during
+    # a copy would otherwise walk the whole imported heap, about 0.2 s.
+    gc.collect()
+    gc.freeze()
     writer_kwargs = {"encoder_threads": encoder_threads, "crf": crf, "preset": preset}
     # The recording process (not the fork server this process was forked from, which a SIGTERM to
     # the process group stops at once): gone when its end of the start-up connection closes.
