@@ -6,17 +6,15 @@ The server ignores SIGTERM, as the copy worker does: systemd's stop signal reach
 process group, and the process that started the server decides when its workers stop. The
 server exits when that process does (multiprocessing closes its end of the server's pipe)."""
 
-import gc
 import importlib
 import signal
 
-from app.startup import DATASET_WORKER_MODULES, configure_process
+from app.startup import DATASET_WORKER_MODULES, configure_process, freeze_heap
 
 signal.signal(signal.SIGTERM, signal.SIG_IGN)
 configure_process(log_level=None)
 for name in DATASET_WORKER_MODULES:
     importlib.import_module(name)
-# What is imported is never freed: out of the collector's sight, a full collection in a worker does
-# not walk it (about 0.2 s for this heap) nor copy its pages, which the workers share with the server.
-gc.collect()
-gc.freeze()
+# Frozen before any fork: a full collection in a worker neither walks this heap nor copies its pages,
+# which the workers share with the server.
+freeze_heap()

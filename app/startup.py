@@ -8,6 +8,7 @@ HF datasets) is not the operator's concern. Logs read ``time LEVEL logger: messa
 
 from __future__ import annotations
 
+import gc
 import logging
 import multiprocessing
 import multiprocessing.context
@@ -38,6 +39,15 @@ def configure_process(log_level: int | None = logging.INFO, *, media: bool = Tru
     from app.datasets.lerobot_api import quiet_torchcodec_warning
 
     quiet_torchcodec_warning()
+
+
+def freeze_heap() -> None:
+    """Moves everything alive now out of the cycle collector's sight, after one collection (so no
+    garbage is frozen with it). For what a process keeps to its end (modules, torch, lerobot:
+    ~400 000 objects), which a full collection would otherwise walk holding the interpreter lock
+    (0.05-0.2 s); later collections scan only what is allocated after this."""
+    gc.collect()
+    gc.freeze()
 
 
 # What a process that writes datasets runs, imported once by the dataset workers' fork server.

@@ -11,7 +11,6 @@ A tick, with absolute deadlines (``next += period``):
 
 from __future__ import annotations
 
-import gc
 import logging
 import queue
 import sys
@@ -34,6 +33,7 @@ from app.recording.rig import Rig
 from app.recording.snapshot import DeviceRow, EpisodeState, EpisodeView, EventKind, EventLog, SessionState, Snapshot
 from app.recording.timing import EpisodeTiming
 from app.standardize.worker import StandardizedCopyWorker
+from app.startup import freeze_heap
 from drivers.piper import describe_faults
 
 log = logging.getLogger(__name__)
@@ -202,10 +202,9 @@ class Session:
         # Everything the process holds by now (lerobot, torch, pandas: ~400 000 objects) lives as long
         # as the process. Left to the cycle collector, a full collection walks all of it holding the
         # GIL (60-200 ms measured on 2 cores), whichever thread triggers it, and the tick cannot run
-        # meanwhile. Frozen (after one collection, so no garbage is frozen with it), it is never walked
-        # again; numpy arrays, the bulk of an episode's buffers, are not tracked by the collector at all.
-        gc.collect()
-        gc.freeze()
+        # meanwhile. Frozen, it is never walked again; numpy arrays, the bulk of an episode's buffers,
+        # are not tracked by the collector at all.
+        freeze_heap()
         self.rig.start_operator_day()
         self._stop.clear()
         self._thread = threading.Thread(target=self._loop, name="control-tick", daemon=True)

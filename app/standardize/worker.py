@@ -8,7 +8,6 @@ at a lower CPU priority so the 30 Hz control tick keeps its deadlines on a small
 
 from __future__ import annotations
 
-import gc
 import logging
 import multiprocessing as mp
 import os
@@ -21,7 +20,7 @@ from pathlib import Path
 
 from app.config import ISRSettings
 from app.datasets import lerobot_api
-from app.startup import configure_process, dataset_worker_context
+from app.startup import configure_process, dataset_worker_context, freeze_heap
 
 log = logging.getLogger(__name__)
 
@@ -63,10 +62,8 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
 
     selector = isr_selector(isr, gripper_max_m=gripper_max_m)
     warm_up_isr(isr)
-    # Out of the collector's sight, what start-up made (spawned or forked): a full collection during
-    # a copy would otherwise walk the whole imported heap, about 0.2 s.
-    gc.collect()
-    gc.freeze()
+    # What start-up made: a full collection during a copy would otherwise walk it, about 0.2 s.
+    freeze_heap()
     writer_kwargs = {"encoder_threads": encoder_threads, "crf": crf, "preset": preset}
     # The recording process (not the fork server this process was forked from, which a SIGTERM to
     # the process group stops at once): gone when its end of the start-up connection closes.

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import contextlib
 import enum
-import gc
 import logging
 import os
 import signal
@@ -54,6 +53,7 @@ from app.frontends.tui.widgets import (
     joint_rows,
 )
 from app.recording.snapshot import EventKind, SessionState
+from app.startup import freeze_heap
 
 log = logging.getLogger(__name__)
 
@@ -95,15 +95,6 @@ class ProcessPreviewLoader:
         if self._pool is not None:
             self._pool.shutdown(wait=False, cancel_futures=True)
             self._pool = None
-
-
-def freeze_heap() -> None:
-    """Moves everything alive now (the modules, the widgets of the drawn screen) out of the cycle
-    collector's sight: a full collection over that heap holds the interpreter lock for 20-50 ms every
-    few seconds, and the e-stop key is parsed on a thread that needs the lock. Later collections scan
-    only what the screen allocates after this."""
-    gc.collect()
-    gc.freeze()
 
 
 def _lower_priority() -> None:
@@ -321,6 +312,9 @@ class MainScreen(Screen):
 
     def _show(self, snapshot, phase: str) -> None:
         if self.last_snapshot is None and self.app.freeze_heap_when_drawn:
+            # The modules and the drawn screen's widgets: a full collection over them holds the
+            # interpreter lock for 20-50 ms every few seconds, and the e-stop key is parsed on a
+            # thread that needs the lock.
             self.app.call_after_refresh(freeze_heap)
         self.last_snapshot = snapshot
         banner = self.query_one(StateBanner)
