@@ -824,7 +824,8 @@ def run_isr_teleop(args, workdir: Path, results: list[dict]) -> None:
                 save_to_ready_observed_s=t_ready - t_save,
                 copy_done_s=episode.get("copy_latency_s") or t_copy - t_save,
                 isr_kept=episode["isr_frames"], isr_total=episode["frames"],
-                episode_index=episode["episode_index"], process_cpu=cpu_rec, gop=rig.gop,
+                episode_index=episode["episode_index"], process_cpu=cpu_rec, process_cpu_after_save=cpu_save,
+                gop=rig.gop,
                 copy_video=rig.copy_video_method(episode["episode_index"]),
                 raw_video_mb_per_min=rig.raw_video_bytes(episode["episode_index"]) / 1e6 / (frames / 30 / 60),
                 encoder_cores=encoder_cores,
@@ -1230,21 +1231,27 @@ def table(durations: list[float], runs: dict[str, dict]) -> str:
     row("CPU while recording (cores: process + children)", "", cpu("cpu_recording"))
     row("CPU save → ready / copy done (cores)", "", cpu("cpu_after_save"))
     row("wall time save → ready / copy done (s)", "", lambda m, e: _fmt(e["cpu_after_save"]["wall_s"], 1))
-    def per_process(m, e):
-        cpu = e.get("process_cpu")
-        if not cpu:
-            return "—"
-        return ", ".join(f"{k} {_fmt(v, 2)}" for k, v in cpu["processes"].items())
+    def per_process(window):
+        def cell(m, e):
+            cpu = e.get(window)
+            if not cpu:
+                return "—"
+            return ", ".join(f"{k} {_fmt(v, 2)}" for k, v in cpu["processes"].items())
+        return cell
 
-    def per_thread(m, e):
-        cpu = e.get("process_cpu")
-        if not cpu:
-            return "—"
-        top = sorted(cpu["threads"].items(), key=lambda kv: -kv[1])[:8]
-        return ", ".join(f"{k} {v:.2f}" for k, v in top)
+    def per_thread(window):
+        def cell(m, e):
+            cpu = e.get(window)
+            if not cpu:
+                return "—"
+            top = sorted(cpu["threads"].items(), key=lambda kv: -kv[1])[:8]
+            return ", ".join(f"{k} {v:.2f}" for k, v in top)
+        return cell
 
-    row("CPU per process while recording (cores)", "", per_process)
-    row("daemon's busiest threads while recording (cores)", "", per_thread)
+    row("CPU per process while recording (cores)", "", per_process("process_cpu"))
+    row("daemon's busiest threads while recording (cores)", "", per_thread("process_cpu"))
+    row("CPU per process save → copy done (cores)", "", per_process("process_cpu_after_save"))
+    row("daemon's busiest threads save → copy done (cores)", "", per_thread("process_cpu_after_save"))
     row("other processes' CPU while recording (cores)", "", lambda m, e: _fmt(
         e["cpu_recording"]["other_processes_cores"], 2))
     row("peak RSS while recording (MB)", "", lambda m, e: _fmt(e["rss"]["peak_mb"], 0))
