@@ -697,9 +697,13 @@ class DaemonUnderTest:
         daemon_pid = self.daemon.pid
         children = direct_children(daemon_pid)
         sim_rig = next((pid for pid in children if b"sim-rig" in _cmdline(pid)), None)
-        # The copy worker is forked from the daemon's dataset-worker fork server (app.startup).
+        # The daemon forks its copy worker itself (same command line); a daemon that could not (it ran
+        # threads at start-up) has it forked from its dataset-worker fork server (app.startup).
+        own = _cmdline(daemon_pid)
+        workers = [pid for pid in children if own and _cmdline(pid) == own]
         fork_server = next((pid for pid in children if b"multiprocessing.forkserver" in _cmdline(pid)), None)
-        workers = direct_children(fork_server) if fork_server is not None else []
+        if not workers and fork_server is not None:
+            workers = direct_children(fork_server)
         return {"daemon": daemon_pid, "copy worker": workers[0] if workers else None, "sim-rig": sim_rig,
                 "tui": self.tui.proc.pid if self.tui is not None else None}
 

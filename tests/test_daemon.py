@@ -27,6 +27,24 @@ from app.frontends.control import send_command
 from app.frontends.daemon import Daemon
 
 
+def _children(pid: int) -> dict[int, bytes]:
+    """Direct children of ``pid`` and their command lines."""
+    out = {}
+    for task in os.listdir(f"/proc/{pid}/task"):
+        try:
+            with open(f"/proc/{pid}/task/{task}/children") as f:
+                children = [int(c) for c in f.read().split()]
+        except OSError:
+            continue
+        for child in children:
+            try:
+                with open(f"/proc/{child}/cmdline", "rb") as f:
+                    out[child] = f.read()
+            except OSError:
+                pass
+    return out
+
+
 def _ctl(socket_path, command):
     out = subprocess.run([sys.executable, "-m", "app", "ctl", command, "--socket", str(socket_path)],
                          cwd=REPO, capture_output=True, text=True, timeout=30)
@@ -46,6 +64,12 @@ def test_daemon_socket_ctl_and_sigterm_saves(tmp_path):
     run = DaemonRun(config_path)
     try:
         run.wait_for(r"engaged")
+        # The copy worker is forked from the daemon itself (sharing its imports): no fork server.
+        with open(f"/proc/{run.proc.pid}/cmdline", "rb") as f:
+            own = f.read()
+        children = _children(run.proc.pid)
+        assert list(children.values()).count(own) == 1, children
+        assert not any(b"forkserver" in cmdline for cmdline in children.values()), children
         mode = stat.S_IMODE(os.stat(socket_path).st_mode)
         assert mode == 0o600, oct(mode)
         # The log line comes from the tick that engaged; the status is the snapshot it publishes next.

@@ -252,6 +252,34 @@ def test_dataset_workers_start_with_the_dataset_stack_already_imported():
     assert child.exitcode == 0
 
 
+def test_a_copy_worker_asked_to_fork_from_a_process_with_threads_comes_from_the_fork_server(tmp_path):
+    import threading
+
+    from recording_helpers import wait_until
+
+    from app.config import load_config
+    from app.standardize.worker import StandardizedCopyWorker
+
+    release = threading.Event()
+    other = threading.Thread(target=release.wait, name="another thread")
+    other.start()
+    try:
+        worker = StandardizedCopyWorker(tmp_path / "raw", tmp_path / "isr", load_config().isr, vcodec="h264",
+                                        encoder_threads=1, crf=23, gripper_max_m=0.07, fork_from_here=True)
+        worker.start()
+    finally:
+        release.set()
+        other.join()
+    try:
+        wait_until(lambda: worker.pid is not None, 120, what="the worker to start")
+        with open(f"/proc/{worker.pid}/stat") as f:
+            parent = int(f.read().rsplit(")", 1)[1].split()[1])
+        assert parent != os.getpid()  # forked by the fork server, not from this multi-threaded process
+    finally:
+        worker.stop()
+    assert not worker.alive
+
+
 def test_a_copy_worker_that_cannot_start_says_so_and_stops_cleanly(tmp_path, monkeypatch):
     from app.config import load_config
     from app.standardize.worker import StandardizedCopyWorker

@@ -199,11 +199,20 @@ class Daemon:
                 previous_handlers[sig] = signal.signal(sig, lambda s, _f: self.request_stop(signal.Signals(s).name))
             except ValueError:  # not the main thread (tests): the caller stops us instead
                 pass
+        prepare_error: Exception | None = None
+        try:
+            # Before the control socket's thread starts: with this the only thread, the copy worker
+            # is forked from this process and shares its imports (app.recording.session.Session.prepare).
+            self.session.prepare(fork_copy_worker=True)
+        except Exception as exc:  # noqa: BLE001 - said to the clients as a start-up failure below
+            prepare_error = exc
         opened = False
         try:
             self.server.start()
             log.info("control socket at %s", cfg.daemon.socket_path)
             try:
+                if prepare_error is not None:
+                    raise prepare_error
                 self.session.open()
             except Exception as exc:  # noqa: BLE001 - said to the clients, then raised for the CLI
                 self.failure = f"{type(exc).__name__}: {exc}"

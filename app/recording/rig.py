@@ -19,7 +19,7 @@ import numpy as np
 
 from app.config import RigConfig
 from app.recording.mapping import JointMapping
-from app.recording.sim_rig import SimRigConnection, connect_sim_rig
+from app.recording.sim_rig import PendingSimRig, SimRigConnection, open_sim_rig
 from drivers.alicia_d import AliciaD, AliciaDConfig
 from drivers.cameras import Camera, CameraConfig
 from drivers.piper import Piper, PiperConfig
@@ -59,6 +59,7 @@ class Rig:
         self.mapping = JointMapping(config.mapping, config.gripper)
         self.sim: SimulatedDevices | None = None  # the simulators, when they run in this process
         self.sim_rig: SimRigConnection | None = None  # the sim-rig process, when they run in their own
+        self._pending_sim_rig: PendingSimRig | None = None  # launched by launch_simulators, not yet connected
         self.follower_interface = config.follower.interface
         self.follower_channel = config.follower.channel
         self.leader: LeaderDevice | None = None
@@ -67,12 +68,25 @@ class Rig:
         self.is_connected = False
 
     # ------------------------------------------------------------------ simulated devices
+    def launch_simulators(self) -> None:
+        """Starts the sim-rig process now (simulated rig in its own process only), so it comes up while
+        the caller does other start-up work; connect() then waits for it. Undone by disconnect()."""
+        cfg = self.config
+        if cfg.simulated and not cfg.sim_rig.in_recording_process and self.sim_rig is None \
+                and self._pending_sim_rig is None:
+            self._pending_sim_rig = open_sim_rig(cfg)
+
     def _attach_sim_rig(self) -> tuple[str, dict]:
         """The sim-rig process's devices: (leader port, camera sources); the follower's bus is set."""
         from drivers.cameras.shared_memory import SharedMemoryFrameSource
         from drivers.unix_can import INTERFACE_NAME, ensure_registered
 
-        self.sim_rig = connect_sim_rig(self.config)
+        pending, self._pending_sim_rig = self._pending_sim_rig or open_sim_rig(self.config), None
+        try:
+            self.sim_rig = pending.wait()
+        except BaseException:
+            pending.cancel()
+            raise
         publication = self.sim_rig.publication
         if publication.can_interface == INTERFACE_NAME:
             ensure_registered()
@@ -206,6 +220,9 @@ class Rig:
             except Exception:  # noqa: BLE001
                 log.exception("stopping the simulated rig")
             self.sim_rig = None
+        pending, self._pending_sim_rig = self._pending_sim_rig, None
+        if pending is not None:
+            pending.cancel()
         self.follower_interface, self.follower_channel = self.config.follower.interface, self.config.follower.channel
         self.is_connected = False
 

@@ -108,6 +108,7 @@ class Session:
         self.recorder: RecorderThread | None = None
         self.copier: StandardizedCopyWorker | None = None
         self._standardized_copies = standardized_copies
+        self._prepared = False  # prepare() has run
         self._on_saved_callbacks: list = []
         self._pending_records: deque[EpisodeRecord] = deque()  # ended, outcome not yet known
         self._estop_requested = threading.Event()
@@ -134,22 +135,52 @@ class Session:
         """Repairs the datasets, starts the writers and connects the rig."""
         self.state = SessionState.STARTING
         try:
+            self.prepare()
             self.open_writers()
             self.connect()
         except BaseException:
             self.state = SessionState.DISCONNECTED
             raise
 
-    def open_writers(self) -> None:
+    def prepare(self, *, fork_copy_worker: bool = False) -> None:
+        """The slow start-up work that touches no dataset and no device: the sim-rig process launched,
+        lerobot's dataset stack imported (seconds of CPU), the standardized-copy worker started. Once.
+
+        By default the worker comes from the dataset workers' fork server, which imports the stack on
+        the other core meanwhile. With ``fork_copy_worker`` (a caller with no other thread, the daemon
+        before its control socket opens) it is forked from this process once the stack is imported,
+        so it shares those imports instead of making a second copy (~5 s of CPU, ~1 GB)."""
+        if self._prepared:
+            return
+        self._prepared = True
+        self.rig.launch_simulators()  # comes up while this process imports
+        copies = self._standardized_copies and self.copier is None
+        if copies and not fork_copy_worker:
+            self._start_copier(fork_from_here=False)
         # Importing lerobot (torch, datasets) takes seconds of GIL; do it before the tick runs,
         # not in the writer thread at the first episode.
         lerobot_api.import_dataset_stack()
+        if copies and fork_copy_worker:
+            freeze_heap()  # the worker then never walks the imported heap, so never copies its pages
+            self._start_copier(fork_from_here=True)
+
+    def _start_copier(self, *, fork_from_here: bool) -> None:
+        cfg = self.config
+        self.copier = StandardizedCopyWorker(
+            cfg.raw_dir, cfg.isr_dir, cfg.isr, vcodec=cfg.dataset.video_codec,
+            encoder_threads=cfg.dataset.encoder_threads, crf=cfg.dataset.crf,
+            preset=cfg.dataset.video_preset, gripper_max_m=cfg.gripper.stroke_max_m,
+            fork_from_here=fork_from_here)
+        self.copier.start()  # it copies only when asked (after the repairs below)
+
+    def open_writers(self) -> None:
+        lerobot_api.import_dataset_stack()  # at once when prepare() did it
+        cfg = self.config
 
         from app.datasets.errors import DatasetMismatchError
         from app.datasets.layout import describe_mismatch, read_info
         from app.datasets.repair import repair_dataset
 
-        cfg = self.config
         for directory in (cfg.raw_dir, cfg.isr_dir):
             if directory.exists():
                 report = repair_dataset(directory)
@@ -172,14 +203,9 @@ class Session:
             # Image stats of a remuxed copy without decoding; a re-encoded copy gets them from its encoder.
             log_frame_histograms=self._standardized_copies and cfg.dataset.gop == 1)
         self.recorder.start()
-        if not self._standardized_copies:
-            return
-        self.copier = StandardizedCopyWorker(
-            cfg.raw_dir, cfg.isr_dir, cfg.isr, vcodec=cfg.dataset.video_codec,
-            encoder_threads=cfg.dataset.encoder_threads, crf=cfg.dataset.crf,
-            preset=cfg.dataset.video_preset, gripper_max_m=cfg.gripper.stroke_max_m)
-        self.copier.start()
-        if cfg.raw_dir.exists():
+        if self._standardized_copies and self.copier is None:
+            self._start_copier(fork_from_here=False)
+        if self.copier is not None and cfg.raw_dir.exists():
             self.copier.request_sync()  # completes any copy a crash left pending
 
     def connect(self) -> None:

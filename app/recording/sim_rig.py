@@ -162,8 +162,57 @@ def find_sim_rig(config: RigConfig) -> pub.SimRigPublication | None:
         return publication
 
 
-def start_sim_rig(spec: SimRigSpec, *, timeout_s: float) -> SimRigConnection:
-    """A new sim-rig for ``spec``, a child of this process that ends with it."""
+class PendingSimRig:
+    """A sim-rig being connected to: one already running (``connection`` given), or a child process
+    launched and not yet published. ``wait()`` gives the connection. Launching first and waiting
+    later lets the recording process import its dataset stack while the sim-rig starts."""
+
+    def __init__(self, *, connection: SimRigConnection | None = None, process: subprocess.Popen | None = None,
+                 runtime_dir: Path | None = None, log_path: Path | None = None, log_offset: int = 0,
+                 timeout_s: float = 0.0):
+        self._connection = connection
+        self._process = process
+        self._runtime_dir = runtime_dir
+        self._log_path = log_path
+        self._log_offset = log_offset
+        self._deadline = time.monotonic() + timeout_s
+        self._timeout_s = timeout_s
+
+    def wait(self) -> SimRigConnection:
+        if self._connection is not None:
+            return self._connection
+        proc, log_path = self._process, self._log_path
+        while True:
+            try:
+                publication = pub.read_publication(self._runtime_dir)
+                if publication.pid == proc.pid:
+                    log.info("simulated rig started (pid %d) in %s", proc.pid, self._runtime_dir)
+                    self._connection = SimRigConnection(publication, proc, log_path)
+                    return self._connection
+            except pub.SimRigNotRunning:
+                pass
+            code = proc.poll()
+            if code is not None:
+                raise pub.SimRigError(f"the simulated rig did not start (exit status {code}): "
+                                      f"{_last_line(log_path, self._log_offset)}")
+            if time.monotonic() > self._deadline:
+                self.cancel()
+                raise pub.SimRigError(f"the simulated rig did not come up within {self._timeout_s:g} s "
+                                      f"(log: {log_path}): {_last_line(log_path, self._log_offset)}")
+            time.sleep(_POLL_S)
+
+    def cancel(self) -> None:
+        """Stops a sim-rig launched here that was never waited for (the recording process gave up)."""
+        if self._connection is not None:
+            self._connection.close()
+        elif self._process is not None and self._process.poll() is None:
+            self._process.kill()
+            self._process.wait()
+
+
+def launch_sim_rig(spec: SimRigSpec, *, timeout_s: float) -> PendingSimRig:
+    """Launches a new sim-rig for ``spec``, a child of this process that ends with it; it must
+    publish itself within ``timeout_s`` of now."""
     runtime_dir = Path(spec.runtime_dir)
     runtime_dir.mkdir(parents=True, exist_ok=True, mode=0o700)
     spec_path = runtime_dir / pub.SPEC_FILE
@@ -173,25 +222,13 @@ def start_sim_rig(spec: SimRigSpec, *, timeout_s: float) -> SimRigConnection:
         offset = log_file.tell()
         proc = subprocess.Popen(sim_rig_command(spec_path, os.getpid()), stdin=subprocess.DEVNULL, stdout=log_file,
                                 stderr=subprocess.STDOUT, env=dict(os.environ, PYTHONUNBUFFERED="1"))
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            publication = pub.read_publication(runtime_dir)
-            if publication.pid == proc.pid:
-                log.info("simulated rig started (pid %d) in %s", proc.pid, runtime_dir)
-                return SimRigConnection(publication, proc, log_path)
-        except pub.SimRigNotRunning:
-            pass
-        code = proc.poll()
-        if code is not None:
-            raise pub.SimRigError(f"the simulated rig did not start (exit status {code}): "
-                                  f"{_last_line(log_path, offset)}")
-        if time.monotonic() > deadline:
-            proc.kill()
-            proc.wait()
-            raise pub.SimRigError(f"the simulated rig did not come up within {timeout_s:g} s "
-                                  f"(log: {log_path}): {_last_line(log_path, offset)}")
-        time.sleep(_POLL_S)
+    return PendingSimRig(process=proc, runtime_dir=runtime_dir, log_path=log_path, log_offset=offset,
+                         timeout_s=timeout_s)
+
+
+def start_sim_rig(spec: SimRigSpec, *, timeout_s: float) -> SimRigConnection:
+    """A new sim-rig for ``spec``, a child of this process that ends with it."""
+    return launch_sim_rig(spec, timeout_s=timeout_s).wait()
 
 
 def _last_line(path: Path, offset: int) -> str:
@@ -207,12 +244,18 @@ def _last_line(path: Path, offset: int) -> str:
     return lines[-1] if lines else "no output"
 
 
-def connect_sim_rig(config: RigConfig) -> SimRigConnection:
-    """The sim-rig for this config: the one running in its runtime directory, else a new child."""
+def open_sim_rig(config: RigConfig) -> PendingSimRig:
+    """Begins connecting to the sim-rig for this config: the one running in its runtime directory,
+    else a new child launched now."""
     spec = spec_for(config)
     publication = find_sim_rig(config)
     if publication is not None:
         _check_usable(publication, spec)
         log.info("using the simulated rig already running (pid %d) in %s", publication.pid, publication.runtime_dir)
-        return SimRigConnection(publication, None, None)
-    return start_sim_rig(spec, timeout_s=config.sim_rig.start_timeout_s)
+        return PendingSimRig(connection=SimRigConnection(publication, None, None))
+    return launch_sim_rig(spec, timeout_s=config.sim_rig.start_timeout_s)
+
+
+def connect_sim_rig(config: RigConfig) -> SimRigConnection:
+    """The sim-rig for this config: the one running in its runtime directory, else a new child."""
+    return open_sim_rig(config).wait()

@@ -143,13 +143,25 @@ def isr_selector(isr: ISRSettings, *, gripper_max_m: float):
                                 use_capture_times=isr.use_capture_times)
 
 
+def _single_threaded() -> bool:
+    return threading.active_count() == 1
+
+
 class StandardizedCopyWorker:
-    """Front end in the recording process; the work happens in a child process (forked from the
-    dataset workers' fork server)."""
+    """Front end in the recording process; the work happens in a child process, forked from the
+    dataset workers' fork server or (``fork_from_here``) from the recording process itself."""
 
     def __init__(self, raw_dir: Path, isr_dir: Path, isr: ISRSettings, *, vcodec: str,
-                 encoder_threads: int, crf: int, gripper_max_m: float, preset: str | None = None):
-        ctx = dataset_worker_context()
+                 encoder_threads: int, crf: int, gripper_max_m: float, preset: str | None = None,
+                 fork_from_here: bool = False):
+        """``fork_from_here``: fork the worker from this process at start(), which must then have no
+        other thread (else the fork server is used, and a warning says why)."""
+        self._fork_here = fork_from_here and _single_threaded()
+        if fork_from_here and not self._fork_here:
+            log.info("the copy worker is started from the fork server: this process already runs threads (%s), "
+                        "and forking it could leave the worker a lock another thread held",
+                        ", ".join(t.name for t in threading.enumerate()))
+        ctx = mp.get_context("fork") if self._fork_here else dataset_worker_context()
         self._requests = ctx.Queue()
         self._events = ctx.Queue()
         self._process = ctx.Process(
@@ -165,6 +177,9 @@ class StandardizedCopyWorker:
         self._starter: threading.Thread | None = None
 
     def start(self) -> None:
+        if self._fork_here:
+            self._start_process()  # a fork: quick, and from the one thread there is
+            return
         # Starting waits for the fork server to import the dataset stack (seconds, the first time in
         # a process): off the caller's thread, so the recording process goes on opening meanwhile.
         self._starter = threading.Thread(target=self._start_process, name="isr-copy-start", daemon=True)
@@ -211,6 +226,11 @@ class StandardizedCopyWorker:
     def busy(self) -> bool:
         with self._lock:
             return self._outstanding > 0
+
+    @property
+    def pid(self) -> int | None:
+        """The worker process's id once it is started."""
+        return self._process.pid
 
     @property
     def alive(self) -> bool:
