@@ -245,6 +245,32 @@ async def test_daemon_failure_is_shown_with_its_reason(tmp_path):
     assert app.return_code == 1
 
 
+class StartingDaemonProcess:
+    """The daemon process a TUI launched, still running, its socket not open yet."""
+    log_path = "daemon.log"
+
+    def poll(self):
+        return None
+
+    def failure_reason(self) -> str:
+        return ""
+
+
+@run_async
+async def test_a_daemon_the_tui_started_is_shown_starting_until_its_socket_opens(tmp_path):
+    path = tmp_path / "fake.sock"
+    client = DaemonClient(path).start()
+    app = TeleopApp(client, daemon=StartingDaemonProcess(), preview_loader=synthetic_preview)
+    async with app.run_test(size=SIZE) as pilot:
+        await wait_for(pilot, lambda: any("starting the recording daemon" in a
+                                          for a in app.screen.query_one("#alerts").alerts), "the starting alert")
+        assert app.phase == "connecting"
+        with FakeDaemon(path, "idle"):  # the daemon opens its socket
+            await attached(pilot)
+            assert not any("starting the recording daemon" in a for a in app.screen.query_one("#alerts").alerts)
+    client.close()
+
+
 @run_async
 async def test_connection_loss_is_shown_and_the_screen_reattaches(tmp_path):
     path = tmp_path / "fake.sock"

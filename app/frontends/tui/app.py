@@ -513,6 +513,9 @@ class TeleopApp(App[int]):
             return (f"connection to the recording daemon lost ({self.client.last_error}); reconnecting… "
                     "The recording goes on in the daemon: the leader's button still starts and saves episodes.",)
         if phase == Phase.CONNECTING and self.client.status != ConnectionStatus.CONNECTED:
+            if self.daemon is not None and self.daemon.poll() is None:
+                # The daemon opens its socket once it has imported its dataset libraries (seconds).
+                return ("starting the recording daemon… (loading its dataset libraries)",)
             return (f"connecting to the recording daemon… ({self.client.last_error or self.client.path})",)
         return ()
 
