@@ -57,11 +57,11 @@ DATASET_WORKER_MODULES = ("lerobot.datasets.lerobot_dataset", "app.datasets.writ
 
 def dataset_worker_context() -> multiprocessing.context.BaseContext:
     """The multiprocessing context of the processes that write datasets (offline pool workers, and the
-    copy worker of a recording process that cannot fork it itself: Session.prepare). A fork server: one fresh process imports lerobot's dataset stack and the
-    copy's modules (torch, HF datasets: about 5 s of CPU) once, and every worker is forked from
-    it, so a pool of N workers imports once, not N times, and shares those pages. The server
-    is started from this process's environment and sys.path and has no threads, so forking
-    from it is safe; a worker's parent is the server, which ignores SIGTERM and exits when this
+    copy worker of a recording process that cannot fork it itself: Session.prepare). A fork server:
+    one fresh process imports lerobot's dataset stack and the copy's modules (torch, HF datasets:
+    about 5 s of CPU) once, and every worker is forked from it, so a pool of N workers imports once,
+    not N times, and shares those pages. The server is started from this process's environment and
+    sys.path and has no threads, so forking from it is safe; a worker's parent is the server, which ignores SIGTERM and exits when this
     process does (app/fork_server_preload.py)."""
     context = multiprocessing.get_context("forkserver")
     context.set_forkserver_preload(["app.fork_server_preload"])

@@ -65,8 +65,8 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
     # What start-up made: a full collection during a copy would otherwise walk it, about 0.2 s.
     freeze_heap()
     writer_kwargs = {"encoder_threads": encoder_threads, "crf": crf, "preset": preset}
-    # The recording process (not the fork server this process was forked from, which a SIGTERM to
-    # the process group stops at once): gone when its end of the start-up connection closes.
+    # The recording process (also when this process was forked by the fork server, which a SIGTERM
+    # to the process group stops at once): gone when its end of the start-up connection closes.
     recording_process = mp.parent_process()
     prepared = False  # the copy repaired and meta/isr.json checked, by this process, with no error since
     while True:
@@ -143,10 +143,6 @@ def isr_selector(isr: ISRSettings, *, gripper_max_m: float):
                                 use_capture_times=isr.use_capture_times)
 
 
-def _single_threaded() -> bool:
-    return threading.active_count() == 1
-
-
 class StandardizedCopyWorker:
     """Front end in the recording process; the work happens in a child process, forked from the
     dataset workers' fork server or (``fork_from_here``) from the recording process itself."""
@@ -155,12 +151,12 @@ class StandardizedCopyWorker:
                  encoder_threads: int, crf: int, gripper_max_m: float, preset: str | None = None,
                  fork_from_here: bool = False):
         """``fork_from_here``: fork the worker from this process at start(), which must then have no
-        other thread (else the fork server is used, and a warning says why)."""
-        self._fork_here = fork_from_here and _single_threaded()
+        other thread (else the fork server is used, and the log says why)."""
+        self._fork_here = fork_from_here and threading.active_count() == 1
         if fork_from_here and not self._fork_here:
             log.info("the copy worker is started from the fork server: this process already runs threads (%s), "
-                        "and forking it could leave the worker a lock another thread held",
-                        ", ".join(t.name for t in threading.enumerate()))
+                     "and forking it could leave the worker a lock another thread held",
+                     ", ".join(t.name for t in threading.enumerate()))
         ctx = mp.get_context("fork") if self._fork_here else dataset_worker_context()
         self._requests = ctx.Queue()
         self._events = ctx.Queue()
