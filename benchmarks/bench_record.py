@@ -831,6 +831,7 @@ def run_isr_teleop(args, workdir: Path, results: list[dict]) -> None:
                 episode_index=episode["episode_index"], process_cpu=cpu_rec, process_cpu_after_save=cpu_save,
                 gop=rig.gop,
                 copy_video=rig.copy_video_method(episode["episode_index"]),
+                copy_selected_early=episode.get("copy_selected_early"),
                 raw_video_mb_per_min=rig.raw_video_bytes(episode["episode_index"]) / 1e6 / (frames / 30 / 60),
                 encoder_cores=encoder_cores,
                 encoder_ms_per_frame=(encoder_cores * cpu_rec["wall_s"] * 1e3 / (frames * len(encoders))
@@ -1215,8 +1216,10 @@ def table(durations: list[float], runs: dict[str, dict]) -> str:
         return _fmt(e["copy_done_s"], 2) + (_mark(e["copy_done_s"] < TARGET_REMUX_COPY_S) if remux else "")
 
     row("save pressed → standardized copy done (s)", f"< {TARGET_REMUX_COPY_S:g} by remux", copy_done)
-    row("standardized copy's video (meta/isr.json)", "remux at gop 1", lambda m, e: (
-        f"{e.get('copy_video') or '—'} (raw gop {e.get('gop', '—')})" if m.startswith("isr-teleop") else "n/a"))
+    row("standardized copy's video (meta/isr.json); its frames selected", "remux at gop 1; during the raw save",
+        lambda m, e: (f"{e.get('copy_video') or '—'} (raw gop {e.get('gop', '—')}); "
+                      + {True: "during the raw save", False: "after the commit"}.get(e.get("copy_selected_early"), "—")
+                      if m.startswith("isr-teleop") else "n/a"))
     row("raw video, both cameras (MB per minute)", "", lambda m, e: _fmt(e.get("raw_video_mb_per_min"), 1)
         if m.startswith("isr-teleop") else "n/a")
     row("lerobot's video encoder threads while recording: encode + its frame stats (cores; ms per frame "

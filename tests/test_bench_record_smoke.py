@@ -37,7 +37,8 @@ def test_bench_record_runs_every_write_path_front_end_and_placement(tmp_path):
     assert "RSS flat in episode length" in stdout
     assert "| leader sample age at the tick p99 / max (ms) |" in stdout
     assert "| isr-teleop + TUI · sim-rig process | 2 |" in stdout  # the e-stop latency table
-    assert "| standardized copy's video (meta/isr.json) | remux at gop 1 | remux (raw gop 1) |" in stdout
+    assert ("| standardized copy's video (meta/isr.json); its frames selected | remux at gop 1; during the raw save "
+            "| remux (raw gop 1); during the raw save | remux (raw gop 1); during the raw save | n/a |") in stdout
     assert "| raw video, both cameras (MB per minute) |" in stdout
     assert "| ticks > 10 ms late during a machine-wide stall; worst of the other late ticks |" in stdout
 
@@ -58,6 +59,7 @@ def test_bench_record_runs_every_write_path_front_end_and_placement(tmp_path):
         episode, estops = runs[name]["episodes"]
         assert episode["copy_done_s"] >= episode["save_to_ready_s"] > 0
         assert 2 <= episode["isr_kept"] <= episode["isr_total"]
+        assert episode["copy_selected_early"] is True
         assert episode["process_cpu"]["processes"]["daemon"] > 0
         assert episode["gop"] == 1 and episode["copy_video"] == "remux"  # sim.toml: all-intra raw video
         assert episode["machine_stalls"]["during_stall"] is not None  # the daemon's clock was matched

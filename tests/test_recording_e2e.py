@@ -65,6 +65,8 @@ def test_record_save_discard_rerecord_resume(tmp_path):
     assert all(e.isr_frames is not None and 2 <= e.isr_frames <= e.frames for e in records)
     # save pressed -> copy committed, on the machine's one monotonic clock: after the raw save
     assert all(e.save_latency_s < e.copy_latency_s < 60 for e in records)
+    # each copy's frames were selected from the recorder's columns while the raw save ran
+    assert all(e.copy_selected_early for e in records)
     assert session.ready
 
     raw = load_lerobot(config.raw_dir)

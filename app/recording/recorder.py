@@ -20,6 +20,7 @@ from typing import Callable
 from app.datasets.features import depth_keys, video_keys
 from app.datasets.frame_histograms import FrameHistogramLog
 from app.datasets.writer import EpisodeDatasetWriter
+from app.recording.episode_columns import EpisodeColumns
 
 log = logging.getLogger(__name__)
 
@@ -61,12 +62,17 @@ class RecorderThread:
 
     With ``log_frame_histograms`` each episode's colour frames are also logged as pixel histograms
     (:mod:`app.datasets.frame_histograms`), from which the standardized copy takes its image stats
-    without decoding. A failure there costs only the log: that episode's copy decodes its frames instead."""
+    without decoding. A failure there costs only the log: that episode's copy decodes its frames instead.
+
+    ``on_saving(episode_index, columns)`` is called as a save begins, in this thread, with the
+    episode's numeric columns (:class:`~app.recording.episode_columns.EpisodeColumns`): the copy worker
+    selects its frames from them while the raw save runs. An error there costs only that head start."""
 
     def __init__(self, raw_dir: Path, *, fps: int, features: dict, robot_type: str,
                  vcodec: str, encoder_threads: int, crf: int, preset: str | None = None, gop: int = 1,
                  on_outcome: Callable[[EpisodeOutcome], None], max_queued_frames: int = 120,
-                 log_frame_histograms: bool = False):
+                 log_frame_histograms: bool = False,
+                 on_saving: Callable[[int, dict], None] | None = None):
         self.raw_dir = raw_dir
         depth = set(depth_keys(features))
         self._histogram_keys = ([k for k in video_keys(features) if k not in depth]
@@ -75,6 +81,8 @@ class RecorderThread:
         self.writer_kwargs = dict(fps=fps, features=features, robot_type=robot_type, vcodec=vcodec,
                                   encoder_threads=encoder_threads, crf=crf, preset=preset, gop=gop)
         self.on_outcome = on_outcome
+        self._on_saving = on_saving
+        self._columns = EpisodeColumns(features) if on_saving is not None else None
         self.frames: queue.Queue = queue.Queue(maxsize=max_queued_frames)
         self._thread = threading.Thread(target=self._run, name="raw-writer", daemon=True)
         self._writer: EpisodeDatasetWriter | None = None
@@ -125,6 +133,7 @@ class RecorderThread:
                     item["task"] = self._task
                     self._log_histograms(item)
                     self._writer.add_frame(item)
+                    self._add_column_row(item)
                     self._frames_in_episode += 1
             except Exception as exc:  # noqa: BLE001 - reported to the session, never fatal
                 log.exception("raw writer failed")
@@ -135,6 +144,8 @@ class RecorderThread:
         self._failed_message = None
         self._frames_in_episode = 0
         self._episode_open = True
+        if self._columns is not None:
+            self._columns.clear()
         if self._writer is None:
             self._writer = EpisodeDatasetWriter(self.raw_dir, **self.writer_kwargs)
             self._writer.open()
@@ -169,6 +180,22 @@ class RecorderThread:
         histograms, self._histograms = self._histograms, None
         if histograms is not None:
             histograms.discard()
+
+    def _add_column_row(self, frame: dict) -> None:
+        if self._columns is None or len(self._columns) != self._frames_in_episode:
+            return  # off, or given up on for this episode
+        try:
+            self._columns.add(frame)
+        except Exception:  # noqa: BLE001 - only the copy's head start is lost
+            log.warning("keeping the episode's columns for the copy worker failed", exc_info=True)
+
+    def _hand_over_columns(self, episode_index: int) -> None:
+        if self._on_saving is None or self._columns is None or len(self._columns) != self._frames_in_episode:
+            return
+        try:
+            self._on_saving(episode_index, self._columns.columns())
+        except Exception:  # noqa: BLE001 - the copy selects from the committed episode instead
+            log.warning("handing the episode's columns to the copy worker failed", exc_info=True)
 
     def _prepare_next(self) -> None:
         """Opens the next episode's writer session right after a save, while nothing records:
@@ -206,6 +233,7 @@ class RecorderThread:
                     outcome = EpisodeOutcome(OutcomeKind.DISCARDED, None, length, msg)
             else:
                 self._finish_histograms()  # before the save: the copy worker hears of the episode after it
+                self._hand_over_columns(writer.episode_index)
                 saved = writer.save()
                 self._histograms = None  # the copy worker's now: it removes the log once the copy is done
                 outcome = EpisodeOutcome(OutcomeKind.SAVED, saved.episode_index, saved.length,

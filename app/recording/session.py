@@ -60,6 +60,7 @@ class EpisodeRecord:
     message: str = ""
     save_latency_s: float | None = None
     copy_latency_s: float | None = None  # save pressed -> standardized copy committed
+    copy_selected_early: bool | None = None  # its frames were selected while the raw save ran
     save_requested_at: float | None = None  # time.monotonic() of the save
     timing: dict | None = None
 
@@ -201,7 +202,8 @@ class Session:
             crf=cfg.dataset.crf, preset=cfg.dataset.video_preset, gop=cfg.dataset.gop,
             on_outcome=self._on_recorder_outcome,
             # Image stats of a remuxed copy without decoding; a re-encoded copy gets them from its encoder.
-            log_frame_histograms=self._standardized_copies and cfg.dataset.gop == 1)
+            log_frame_histograms=self._standardized_copies and cfg.dataset.gop == 1,
+            on_saving=self._on_episode_saving if self._standardized_copies else None)
         self.recorder.start()
         if self._standardized_copies and self.copier is None:
             self._start_copier(fork_from_here=False)
@@ -689,6 +691,12 @@ class Session:
         finally:
             self._outcomes.put(outcome)
 
+    def _on_episode_saving(self, episode_index: int, columns: dict) -> None:
+        """Called in the recorder thread as a save begins: the copy worker selects the frames to keep
+        while the raw save runs, and copies them once the episode is committed."""
+        if self.copier is not None:
+            self.copier.select_ahead(episode_index, self.config.fps, columns)
+
     def _drain_outcomes(self) -> None:
         while True:
             try:
@@ -735,6 +743,7 @@ class Session:
                 record = by_index.get(copy.episode_index)
                 if record is not None:
                     record.isr_frames = copy.kept
+                    record.copy_selected_early = copy.selected_early
                     if record.save_requested_at is not None:
                         record.copy_latency_s = copy.done_at - record.save_requested_at
         while self.copier.errors:

@@ -107,6 +107,7 @@ class EpisodeView:
     message: str = ""
     save_latency_s: float | None = None
     copy_latency_s: float | None = None  # save pressed -> standardized copy committed
+    copy_selected_early: bool | None = None  # its frames were selected while the raw save ran
 
     @property
     def kept_ratio(self) -> float | None:

@@ -34,6 +34,16 @@ class CompletedCopy:
     kept: int
     total: int
     done_at: float  # time.monotonic() when the copy was committed
+    selected_early: bool = False  # its frames were selected while the raw save ran
+
+
+@dataclass(frozen=True)
+class _ColumnsAhead:
+    """An episode's numeric columns, sent as its raw save begins (see EarlySelector)."""
+
+    episode_index: int
+    fps: int
+    columns: dict
 
 
 @dataclass
@@ -59,8 +69,9 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
     lerobot_api.import_dataset_stack()
     from app.datasets.frame_histograms import remove_empty_folder, remove_logs
     from app.standardize.copy import complete_pending
+    from app.standardize.selectors import EarlySelector
 
-    selector = isr_selector(isr, gripper_max_m=gripper_max_m)
+    selector = EarlySelector(isr_selector(isr, gripper_max_m=gripper_max_m))
     warm_up_isr(isr)
     # What start-up made: a full collection during a copy would otherwise walk it, about 0.2 s.
     freeze_heap()
@@ -78,6 +89,9 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
             continue
         except (EOFError, OSError):
             return
+        if isinstance(msg, _ColumnsAhead):
+            selector.select_ahead(msg.episode_index, msg.fps, msg.columns)
+            continue
         if msg == _STOP:
             remove_empty_folder(Path(raw_dir))  # asked to stop: the recorder has stopped, no log is begun
             return
@@ -86,7 +100,10 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
         stop_after = False
         try:
             while True:
-                if requests.get_nowait() == _STOP:
+                queued = requests.get_nowait()
+                if isinstance(queued, _ColumnsAhead):  # the next episode's, already: ahead of its sync
+                    selector.select_ahead(queued.episode_index, queued.fps, queued.columns)
+                elif queued == _STOP:
                     stop_after = True
         except queue.Empty:
             pass
@@ -101,7 +118,8 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
 
             def finished(result) -> None:
                 # CLOCK_MONOTONIC is the machine's, so the recording process can compare it with its own
-                events.put(("done", result.episode_index, result.kept, result.total, time.monotonic()))
+                events.put(("done", result.episode_index, result.kept, result.total, time.monotonic(),
+                            result.episode_index in selector.selected_early))
                 # The frame histograms the recorder logged are of no use once the copy is committed
                 # (earlier ones too: a crash can fall between a commit and this).
                 remove_logs(Path(raw_dir), below=result.episode_index + 1)
@@ -188,6 +206,11 @@ class StandardizedCopyWorker:
             self.errors.append(f"the copy worker did not start ({type(exc).__name__}: {exc}); the pending "
                                "copies are written at the next start")
 
+    def select_ahead(self, episode_index: int, fps: int, columns: dict) -> None:
+        """The numeric columns of the episode about to be committed as `episode_index` (any thread):
+        the worker selects its frames now, and checks them against the committed episode."""
+        self._requests.put(_ColumnsAhead(episode_index, fps, columns))
+
     def request_sync(self) -> None:
         with self._lock:
             self._outstanding += 1
@@ -209,7 +232,7 @@ class StandardizedCopyWorker:
                 if kind == "progress":
                     self.progress = CopyProgress(event[1], event[2], event[3])
                 elif kind == "done":
-                    self.completed.append(CompletedCopy(event[1], event[2], event[3], event[4]))
+                    self.completed.append(CompletedCopy(*event[1:]))
                     self.progress = None
                 elif kind == "error":
                     self.errors.append(event[2])
