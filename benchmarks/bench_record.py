@@ -141,6 +141,9 @@ TARGET_MAX_MS = 25.0
 STALL_PROBE_INTERVAL_S = 0.01
 STALL_PROBE_THRESHOLD_S = 0.02
 STALL_MATCH_S = 0.3
+# The machine-speed probe: a loop of this many additions (about 1 ms of CPU) every this many seconds.
+SPEED_PROBE_INTERVAL_S = 0.05
+SPEED_PROBE_LOOP = 20_000
 TARGET_ESTOP_P99_MS = 20.0
 RSS_SAMPLE_S = 0.5
 RSS_REFERENCE_S = 10.0
@@ -508,6 +511,47 @@ class MachineStallProbe:
                            if started_at - 1.0 <= when <= end + 1.0]}
 
 
+class MachineSpeedProbe:
+    """How fast the machine runs, seen from outside the product: every `interval` s a thread of this
+    benchmark process runs the same pure-Python loop and notes its CPU time. A virtual machine whose
+    host is busy runs it slower (a shared core, a descheduled vCPU charged to whoever ran), and every
+    process's CPU time for the same work grows with it; a run queue does not change it. Speed is the
+    fastest sample's CPU time over a sample's: 1.0 = as fast as this machine went in the benchmark."""
+
+    def __init__(self, interval: float = SPEED_PROBE_INTERVAL_S, loop: int = SPEED_PROBE_LOOP) -> None:
+        self.interval = interval
+        self.loop = loop
+        self.samples: list[tuple[float, float]] = []  # (time.monotonic() at the end, CPU s of the loop)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="speed-probe", daemon=True)
+
+    def start(self) -> "MachineSpeedProbe":
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.interval):
+            start = time.thread_time()
+            total = 0
+            for i in range(self.loop):
+                total += i
+            self.samples.append((time.monotonic(), time.thread_time() - start))
+
+    def speed(self, start: float, end: float) -> dict:
+        """Median and slowest speed of the samples taken from `start` to `end` (time.monotonic())."""
+        samples = list(self.samples)
+        fastest = min((cpu for _, cpu in samples if cpu > 0), default=None)
+        window = sorted(cpu for when, cpu in samples if start <= when <= end and cpu > 0)
+        if fastest is None or not window:
+            return {"median": None, "slowest": None, "samples": len(window)}
+        return {"median": fastest / window[len(window) // 2], "slowest": fastest / window[-1],
+                "samples": len(window)}
+
+
 class EpisodeAborted(RuntimeError):
     """The session aborted the episode (a device went stale, the writer fell behind)."""
 
@@ -774,6 +818,7 @@ def run_isr_teleop(args, workdir: Path, results: list[dict]) -> None:
     sampler = RssSampler(pid=rig.daemon.pid)
     sampler.start()
     probe = MachineStallProbe().start()
+    speed = MachineSpeedProbe().start()
     try:
         def record(duration: float) -> dict:
             _wait(lambda: rig.status()["ready"], args.copy_timeout, "the daemon to be ready")
@@ -832,6 +877,8 @@ def run_isr_teleop(args, workdir: Path, results: list[dict]) -> None:
                 gop=rig.gop,
                 copy_video=rig.copy_video_method(episode["episode_index"]),
                 copy_selected_early=episode.get("copy_selected_early"),
+                machine_speed_recording=speed.speed(t_start, t_save),
+                machine_speed_save=speed.speed(t_save, t_copy),
                 raw_video_mb_per_min=rig.raw_video_bytes(episode["episode_index"]) / 1e6 / (frames / 30 / 60),
                 encoder_cores=encoder_cores,
                 encoder_ms_per_frame=(encoder_cores * cpu_rec["wall_s"] * 1e3 / (frames * len(encoders))
@@ -851,7 +898,8 @@ def run_isr_teleop(args, workdir: Path, results: list[dict]) -> None:
                 continue
             r = results[-1]
             _log(f"isr-teleop {frontend} gop {args.gop}: {duration:g} s done: p99 {r['period_error_ms']['p99_ms']:.2f} "
-                 f"ms, max {r['period_error_ms']['max_ms']:.1f} ms, copy ({r['copy_video']}) {r['copy_done_s']:.2f} s, "
+                 f"ms, max {r['period_error_ms']['max_ms']:.1f} ms, copy ({r['copy_video']}) {r['copy_done_s']:.2f} s "
+                 f"(machine speed {_fmt((r.get('machine_speed_save') or {}).get('median'), 2)}), "
                  f"raw video {r['raw_video_mb_per_min']:.1f} MB/min; late ticks > 10 ms during machine stalls: "
                  f"{(r.get('machine_stalls') or {}).get('during_stall')} of {(r.get('late_ticks') or {}).get('over_10ms')}")
         if args.estop_trials:
@@ -860,6 +908,7 @@ def run_isr_teleop(args, workdir: Path, results: list[dict]) -> None:
             results.append({"estop_latency_ms": latencies, "estop_in_daemon_ms": in_daemon, "duration_s": "estop"})
     finally:
         probe.stop()
+        speed.stop()
         sampler.stop()
         rig.close()
 
@@ -1216,6 +1265,14 @@ def table(durations: list[float], runs: dict[str, dict]) -> str:
         return _fmt(e["copy_done_s"], 2) + (_mark(e["copy_done_s"] < TARGET_REMUX_COPY_S) if remux else "")
 
     row("save pressed → standardized copy done (s)", f"< {TARGET_REMUX_COPY_S:g} by remux", copy_done)
+    def machine_speed(m, e):
+        if not m.startswith("isr-teleop"):
+            return "n/a"
+        rec, save = e.get("machine_speed_recording") or {}, e.get("machine_speed_save") or {}
+        return (f"{_fmt(rec.get('median'), 2)} / {_fmt(rec.get('slowest'), 2)}; "
+                f"{_fmt(save.get('median'), 2)} / {_fmt(save.get('slowest'), 2)}")
+
+    row("machine speed while recording; save → copy done (median / slowest, × the run's fastest)", "", machine_speed)
     row("standardized copy's video (meta/isr.json); its frames selected", "remux at gop 1; during the raw save",
         lambda m, e: (f"{e.get('copy_video') or '—'} (raw gop {e.get('gop', '—')}); "
                       + {True: "during the raw save", False: "after the commit"}.get(e.get("copy_selected_early"), "—")
