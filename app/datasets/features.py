@@ -120,5 +120,12 @@ def user_features(features: dict) -> dict:
     return out
 
 
+def column_shape(feature: dict, rows: int) -> tuple[int, ...]:
+    """The shape of `rows` rows of a numeric feature as the product holds a column of an episode: rows x
+    the feature's shape, and a shape-(1,) feature one value per row (parquet stores it as a scalar)."""
+    shape = tuple(feature["shape"])
+    return (rows,) if shape == (1,) else (rows, *shape)
+
+
 def video_keys(features: dict) -> list[str]:
     return [key for key, ft in features.items() if ft["dtype"] == "video"]

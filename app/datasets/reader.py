@@ -15,6 +15,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from app.datasets.errors import DatasetIntegrityError
+from app.datasets.features import column_shape
 from app.datasets.layout import (
     committed_episodes,
     data_file_path,
@@ -79,9 +80,7 @@ def _column_to_numpy(column, feature: dict | None) -> np.ndarray:
     else:
         array = column.to_numpy(zero_copy_only=False)
     if feature is not None and feature["dtype"] not in ("video", "image", "string"):
-        shape = tuple(feature["shape"])
-        # Shape-(1,) features are scalar columns in parquet; keep them 1-D here too.
-        array = array.astype(feature["dtype"], copy=False).reshape((len(column), *shape) if shape != (1,) else -1)
+        array = array.astype(feature["dtype"], copy=False).reshape(column_shape(feature, len(column)))
     return array
 
 

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from app.datasets.features import column_shape
+
 _NOT_NUMERIC = ("video", "image", "string")
 
 
@@ -17,16 +19,11 @@ class EpisodeColumns:
     """Rows appended frame by frame into arrays that grow by doubling (a few microseconds a frame)."""
 
     def __init__(self, features: dict, *, initial_rows: int = 4096):
-        self._specs = {key: (np.dtype(ft["dtype"]), tuple(ft["shape"]))
-                       for key, ft in features.items() if ft["dtype"] not in _NOT_NUMERIC}
+        self._features = {key: ft for key, ft in features.items() if ft["dtype"] not in _NOT_NUMERIC}
         self._initial_rows = max(1, initial_rows)
         self._buffers: dict[str, np.ndarray] = {}
         self._capacity = 0
         self._rows = 0
-
-    @property
-    def keys(self) -> list[str]:
-        return list(self._specs)
 
     def __len__(self) -> int:
         return self._rows
@@ -40,8 +37,7 @@ class EpisodeColumns:
             self._grow()
         row = self._rows
         for key, buffer in self._buffers.items():
-            value = np.asarray(frame[key])
-            buffer[row] = value.reshape(buffer.shape[1:]) if value.shape != buffer.shape[1:] else value
+            buffer[row] = np.reshape(frame[key], buffer.shape[1:])  # a shape-(1,) value into its one slot
         self._rows += 1
 
     def columns(self) -> dict[str, np.ndarray]:
@@ -51,8 +47,8 @@ class EpisodeColumns:
     def _grow(self) -> None:
         rows = max(self._initial_rows, 2 * self._capacity)
         grown = {}
-        for key, (dtype, shape) in self._specs.items():
-            buffer = np.empty((rows, *shape) if shape != (1,) else (rows,), dtype=dtype)
+        for key, feature in self._features.items():
+            buffer = np.empty(column_shape(feature, rows), dtype=feature["dtype"])
             old = self._buffers.get(key)
             if old is not None:
                 buffer[:self._rows] = old[:self._rows]
