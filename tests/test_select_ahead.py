@@ -74,6 +74,22 @@ def test_an_error_in_the_hand_over_costs_only_the_head_start(tmp_path):
     assert read_episode(raw, 0).length == 60
 
 
+def test_a_failure_keeping_the_columns_costs_only_the_head_start(tmp_path, monkeypatch):
+    real_add = EpisodeColumns.add
+
+    def add(self, frame):
+        if len(self) == 10:
+            raise MemoryError("no room for the columns")
+        real_add(self, frame)
+
+    monkeypatch.setattr(EpisodeColumns, "add", add)
+    handed: list[int] = []
+    raw = tmp_path / "raw"
+    record(raw, [60], lambda index, columns: handed.append(index))
+    assert handed == []  # nothing half-kept is handed over
+    assert read_episode(raw, 0).length == 60
+
+
 class CountingSelector:
     """The ISR selector, counting its runs."""
 
