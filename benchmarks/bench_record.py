@@ -547,8 +547,11 @@ class MachineSpeedProbe:
         fastest = min((cpu for _, cpu in samples if cpu > 0), default=None)
         window = sorted(cpu for when, cpu in samples if start <= when <= end and cpu > 0)
         if fastest is None or not window:
-            return {"median": None, "slowest": None, "samples": len(window)}
-        return {"median": fastest / window[len(window) // 2], "slowest": fastest / window[-1],
+            return {"median": None, "slowest": None, "median_loop_ms": None, "samples": len(window)}
+        median = window[len(window) // 2]
+        # The loop's own CPU time compares runs with each other: a run slow from start to end is slow
+        # against its own fastest sample only as far as its spells differ.
+        return {"median": fastest / median, "slowest": fastest / window[-1], "median_loop_ms": median * 1e3,
                 "samples": len(window)}
 
 
@@ -1268,11 +1271,14 @@ def table(durations: list[float], runs: dict[str, dict]) -> str:
     def machine_speed(m, e):
         if not m.startswith("isr-teleop"):
             return "n/a"
-        rec, save = e.get("machine_speed_recording") or {}, e.get("machine_speed_save") or {}
-        return (f"{_fmt(rec.get('median'), 2)} / {_fmt(rec.get('slowest'), 2)}; "
-                f"{_fmt(save.get('median'), 2)} / {_fmt(save.get('slowest'), 2)}")
+        def speed(window: dict) -> str:
+            return (f"{_fmt(window.get('median'), 2)} / {_fmt(window.get('slowest'), 2)} "
+                    f"({_fmt(window.get('median_loop_ms'), 2)} ms)")
 
-    row("machine speed while recording; save → copy done (median / slowest, × the run's fastest)", "", machine_speed)
+        return f"{speed(e.get('machine_speed_recording') or {})}; {speed(e.get('machine_speed_save') or {})}"
+
+    row("machine speed while recording; save → copy done (median / slowest, × the run's fastest; "
+        "the probe loop's median CPU time)", "", machine_speed)
     row("standardized copy's video (meta/isr.json); its frames selected", "remux at gop 1; during the raw save",
         lambda m, e: (f"{e.get('copy_video') or '—'} (raw gop {e.get('gop', '—')}); "
                       + {True: "during the raw save", False: "after the commit"}.get(e.get("copy_selected_early"), "—")

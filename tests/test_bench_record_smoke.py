@@ -41,7 +41,8 @@ def test_bench_record_runs_every_write_path_front_end_and_placement(tmp_path):
             "| remux (raw gop 1); during the raw save | remux (raw gop 1); during the raw save | n/a |") in stdout
     assert "| raw video, both cameras (MB per minute) |" in stdout
     assert "| ticks > 10 ms late during a machine-wide stall; worst of the other late ticks |" in stdout
-    assert "| machine speed while recording; save → copy done (median / slowest, × the run's fastest) |" in stdout
+    assert ("| machine speed while recording; save → copy done (median / slowest, × the run's fastest; the probe "
+            "loop's median CPU time) |") in stdout
 
     report = json.loads(out.read_text())
     assert report["machine"]["nproc"] >= 1 and len(report["loadavg_start"]) == 3
@@ -62,6 +63,7 @@ def test_bench_record_runs_every_write_path_front_end_and_placement(tmp_path):
         assert 2 <= episode["isr_kept"] <= episode["isr_total"]
         assert episode["copy_selected_early"] is True
         assert 0 < episode["machine_speed_recording"]["median"] <= 1
+        assert episode["machine_speed_recording"]["median_loop_ms"] > 0
         assert episode["process_cpu"]["processes"]["daemon"] > 0
         assert episode["gop"] == 1 and episode["copy_video"] == "remux"  # sim.toml: all-intra raw video
         assert episode["machine_stalls"]["during_stall"] is not None  # the daemon's clock was matched
