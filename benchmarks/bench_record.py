@@ -463,7 +463,26 @@ def _episode_result(duration: float, timing: dict | None, cameras: dict, cpu_rec
     return result
 
 
-class MachineStallProbe:
+class _ProbeThread:
+    """A daemon thread of this benchmark process that watches the machine from `start()` to `stop()`."""
+
+    def __init__(self, name: str) -> None:
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    def start(self):
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+
+    def _run(self) -> None:
+        raise NotImplementedError
+
+
+class MachineStallProbe(_ProbeThread):
     """Stalls of the whole machine, seen from outside the product: a thread of this benchmark process
     sleeps `interval` s in a loop and notes every wake-up at least `threshold` s late (this process
     is an ordinary one, mostly asleep, so on an otherwise working machine it wakes on time). A late
@@ -473,16 +492,7 @@ class MachineStallProbe:
         self.interval = interval
         self.threshold = threshold
         self.stalls: list[tuple[float, float]] = []  # (time.monotonic() at the late wake-up, how late, s)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="stall-probe", daemon=True)
-
-    def start(self) -> "MachineStallProbe":
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(2.0)
+        super().__init__("stall-probe")
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -511,7 +521,7 @@ class MachineStallProbe:
                            if started_at - 1.0 <= when <= end + 1.0]}
 
 
-class MachineSpeedProbe:
+class MachineSpeedProbe(_ProbeThread):
     """How fast the machine runs, seen from outside the product: every `interval` s a thread of this
     benchmark process runs the same pure-Python loop and notes its CPU time. A virtual machine whose
     host is busy runs it slower (a shared core, a descheduled vCPU charged to whoever ran), and every
@@ -522,16 +532,7 @@ class MachineSpeedProbe:
         self.interval = interval
         self.loop = loop
         self.samples: list[tuple[float, float]] = []  # (time.monotonic() at the end, CPU s of the loop)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="speed-probe", daemon=True)
-
-    def start(self) -> "MachineSpeedProbe":
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(2.0)
+        super().__init__("speed-probe")
 
     def _run(self) -> None:
         while not self._stop.wait(self.interval):
