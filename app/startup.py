@@ -61,8 +61,8 @@ def dataset_worker_context() -> multiprocessing.context.BaseContext:
     one fresh process imports lerobot's dataset stack and the copy's modules (torch, HF datasets:
     about 5 s of CPU) once, and every worker is forked from it, so a pool of N workers imports once,
     not N times, and shares those pages. The server is started from this process's environment and
-    sys.path and has no threads, so forking from it is safe; a worker's parent is the server, which ignores SIGTERM and exits when this
-    process does (app/fork_server_preload.py)."""
+    sys.path and has no threads, so forking from it is safe; a worker's parent is the server, which
+    ignores SIGTERM and exits when this process does (app/fork_server_preload.py)."""
     context = multiprocessing.get_context("forkserver")
     context.set_forkserver_preload(["app.fork_server_preload"])
     return context

@@ -190,8 +190,8 @@ class RecorderThread:
             log.warning("keeping the episode's columns for the copy worker failed", exc_info=True)
 
     def _hand_over_columns(self, episode_index: int) -> None:
-        if self._on_saving is None or self._columns is None or len(self._columns) != self._frames_in_episode:
-            return
+        if self._columns is None or len(self._columns) != self._frames_in_episode:
+            return  # off, or given up on for this episode
         try:
             self._on_saving(episode_index, self._columns.columns())
         except Exception:  # noqa: BLE001 - the copy selects from the committed episode instead

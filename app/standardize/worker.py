@@ -80,6 +80,14 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
     # to the process group stops at once): gone when its end of the start-up connection closes.
     recording_process = mp.parent_process()
     prepared = False  # the copy repaired and meta/isr.json checked, by this process, with no error since
+
+    def select_ahead(msg) -> bool:
+        """Selects the frames of an episode whose columns were sent ahead; False for other messages."""
+        if not isinstance(msg, _ColumnsAhead):
+            return False
+        selector.select_ahead(msg.episode_index, msg.fps, msg.columns)
+        return True
+
     while True:
         try:
             msg = requests.get(timeout=1.0)
@@ -89,8 +97,7 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
             continue
         except (EOFError, OSError):
             return
-        if isinstance(msg, _ColumnsAhead):
-            selector.select_ahead(msg.episode_index, msg.fps, msg.columns)
+        if select_ahead(msg):
             continue
         if msg == _STOP:
             remove_empty_folder(Path(raw_dir))  # asked to stop: the recorder has stopped, no log is begun
@@ -101,9 +108,8 @@ def _worker_main(raw_dir: str, isr_dir: str, isr: ISRSettings, vcodec: str,
         try:
             while True:
                 queued = requests.get_nowait()
-                if isinstance(queued, _ColumnsAhead):  # the next episode's, already: ahead of its sync
-                    selector.select_ahead(queued.episode_index, queued.fps, queued.columns)
-                elif queued == _STOP:
+                # Columns sent ahead are the next episode's already: selected now, ahead of its sync.
+                if not select_ahead(queued) and queued == _STOP:
                     stop_after = True
         except queue.Empty:
             pass
