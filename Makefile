@@ -69,9 +69,11 @@ system-deps:
 	@$(INSTALL_FFMPEG_LIBS)
 
 # The FFmpeg libraries are checked on every run too: a venv installed before they were needed has its stamp.
+# One pytest worker per core: the real-time tests in series on one, the batch modules beside them
+# (tests/conftest.py); the groups in the order conftest gives them.
 test: $(STAMP)
 	@$(INSTALL_FFMPEG_LIBS)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto --dist loadgroup --no-loadscope-reorder
 
 demo: $(STAMP)
 	$(VENV)/bin/isr-teleop demo

@@ -41,6 +41,8 @@ from app.standardize.copy import (
 from app.standardize.selectors import every_nth_selector
 from app.startup import dataset_worker_context
 
+pytestmark = pytest.mark.batch  # CPU-bound, no clock to keep: it yields the CPU to the real-time tests
+
 FPS = 30
 H, W = 48, 64
 FRAMES = 20

@@ -26,6 +26,8 @@ from app.datasets.layout import (
 from app.datasets.repair import repair_dataset
 from app.datasets.writer import EpisodeDatasetWriter
 
+pytestmark = pytest.mark.batch  # CPU-bound, no clock to keep: it yields the CPU to the real-time tests
+
 FPS = 30
 H, W = 48, 64
 CAMS = ("front", "wrist")

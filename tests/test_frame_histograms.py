@@ -32,6 +32,8 @@ from app.standardize import copy as standardize_copy
 from app.standardize.copy import complete_pending
 from app.standardize.selectors import every_nth_selector
 
+pytestmark = pytest.mark.batch  # CPU-bound, no clock to keep: it yields the CPU to the real-time tests
+
 FPS = 30
 H, W = 240, 320  # big enough for lerobot's stats to downsample (every 2nd pixel)
 CAMERAS = ("observation.images.front", "observation.images.wrist")

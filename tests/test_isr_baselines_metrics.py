@@ -10,6 +10,8 @@ from isr import ISRParams, calibrate, summarize
 from isr.baselines import douglas_peucker, equal_chord, uniform
 from isr.metrics import max_deviation
 
+pytestmark = pytest.mark.batch  # CPU-bound, no clock to keep: it yields the CPU to the real-time tests
+
 
 def human_like(n, fps=30.0, seed=0):
     rng = np.random.default_rng(seed)

@@ -11,6 +11,8 @@ from hypothesis import strategies as st
 import isr
 from isr import ISRParams, ISRResult, resample
 
+pytestmark = pytest.mark.batch  # CPU-bound, no clock to keep: it yields the CPU to the real-time tests
+
 
 def human_like(n, fps=30.0, seed=0):
     """Pauses, slow approaches and fast transits, like a teleoperated episode."""

@@ -7,6 +7,8 @@ import pytest
 
 from isr.kinematics import DEFAULT_URDF_PATH, PiperKinematics, rpy_from_rotation
 
+pytestmark = pytest.mark.batch  # CPU-bound, no clock to keep: it yields the CPU to the real-time tests
+
 # q (rad) -> flange (mm), flange RPY (deg), TCP at +145 mm along flange z (mm); new DH, fw >= S-V1.6-3.
 FK_VECTORS = [
     ((0, 0, 0, 0, 0, 0), (56.128, 0, 213.266), (0, 85, 0), (200.576, 0, 225.904)),

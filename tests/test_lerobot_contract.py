@@ -17,6 +17,8 @@ from app.datasets.features import build_features
 from app.datasets.layout import newest_episode_rows
 from app.datasets.writer import EpisodeDatasetWriter
 
+pytestmark = pytest.mark.batch  # CPU-bound, no clock to keep: it yields the CPU to the real-time tests
+
 
 def test_the_installed_lerobot_is_the_supported_release():
     assert version("lerobot").startswith(lerobot_api.SUPPORTED_LEROBOT + ".")

@@ -9,6 +9,8 @@ import pytest
 
 from app.datasets.mp4_index import video_sample_table, video_track_index
 
+pytestmark = pytest.mark.batch  # CPU-bound, no clock to keep: it yields the CPU to the real-time tests
+
 FPS = 30
 
 

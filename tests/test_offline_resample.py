@@ -29,6 +29,8 @@ from app.standardize.errors import MissingFeatureError
 from app.standardize.resample import DestinationError, UnsupportedDatasetVersionError, resample_dataset, staging_root
 from app.standardize.sources import make_selector, resolve_position_source
 
+pytestmark = pytest.mark.batch  # CPU-bound, no clock to keep: it yields the CPU to the real-time tests
+
 REPO = Path(__file__).resolve().parents[1]
 
 

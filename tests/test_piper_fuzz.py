@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import can
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from drivers.piper import Piper, PiperConfig, codec
 from drivers.piper.codec import PiperCodecError
+
+pytestmark = pytest.mark.batch  # CPU-bound, no clock to keep: it yields the CPU to the real-time tests
 
 KNOWN_FEEDBACK = [
     codec.ID_ARM_STATUS,

@@ -42,6 +42,8 @@ from app.standardize.executors import StagingJob, build_staging_episode
 from app.standardize.ray_executor import TASK_NAME_PREFIX
 from app.standardize.resample import resample_dataset, staging_root
 
+pytestmark = pytest.mark.batch  # CPU-bound, no clock to keep: it yields the CPU to the real-time tests
+
 REPO = Path(__file__).resolve().parents[1]
 CAMERAS = ("front", "wrist")
 FPS = 30

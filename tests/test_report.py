@@ -12,6 +12,8 @@ from synthetic_datasets import STYLES, default_offline_selector
 from app.frontends.cli import main
 from app.standardize.report import build_report, ks_distance, parse_operators
 
+pytestmark = pytest.mark.batch  # CPU-bound, no clock to keep: it yields the CPU to the real-time tests
+
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 METHODS = ("isr_reference", "isr_constrained", "uniform", "equal_chord", "douglas_peucker")
 

@@ -15,6 +15,8 @@ from app.recording.recorder import OutcomeKind, RecorderThread
 from app.standardize.copy import complete_pending
 from app.standardize.selectors import EarlySelector, Selection, default_isr_selector, every_nth_selector
 
+pytestmark = pytest.mark.batch  # CPU-bound, no clock to keep: it yields the CPU to the real-time tests
+
 FPS = 30
 T0_NS = 1_700_000_000_000_000_000
 

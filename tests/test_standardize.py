@@ -23,6 +23,8 @@ from app.standardize.copy import (
 )
 from app.standardize.selectors import Selection, default_isr_selector, every_nth_selector
 
+pytestmark = pytest.mark.batch  # CPU-bound, no clock to keep: it yields the CPU to the real-time tests
+
 FPS = 30
 H, W = 48, 64
 LENGTHS = (30, 24)

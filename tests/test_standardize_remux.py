@@ -29,6 +29,8 @@ from app.datasets.writer import EpisodeDatasetWriter
 from app.standardize.copy import complete_pending, read_isr_meta, standardize_episode
 from app.standardize.selectors import every_nth_selector
 
+pytestmark = pytest.mark.batch  # CPU-bound, no clock to keep: it yields the CPU to the real-time tests
+
 FPS = 30
 H, W = 48, 64
 LENGTH = 30
