@@ -248,11 +248,23 @@ _BOX_FACES = (
     ((0, 4, 5, 1), (0, -1, 0)), ((2, 3, 7, 6), (0, 1, 0)),
     ((0, 2, 6, 4), (0, 0, -1)), ((1, 5, 7, 3), (0, 0, 1)),
 )
+
+
+def _face_drawing(face, normal) -> tuple[tuple[int, ...], int, float, float]:
+    """(corners, the normal's axis, its sign, the face's shade under _LIGHT_DIR)."""
+    axis = next(i for i, n in enumerate(normal) if n)
+    shade = 0.55 + 0.45 * max(0.0, float(np.dot(np.asarray(normal, dtype=np.float64), _LIGHT_DIR)))
+    return face, axis, float(normal[axis]), shade
 _LIGHT_DIR = np.array([0.3, -0.4, 0.87]) / np.linalg.norm([0.3, -0.4, 0.87])
+_BOX_FACE_DRAWING = tuple(_face_drawing(face, normal) for face, normal in _BOX_FACES)
 
 
 class _Painter:
-    """Projects world geometry through one camera pose and draws it with OpenCV (RGB order)."""
+    """Projects world geometry through one camera pose and draws it with OpenCV (RGB order).
+
+    A frame draws a few dozen small primitives, so the per-primitive projection works on Python
+    floats: numpy's per-call overhead on 3-vectors cost more than the drawing itself. The float
+    arithmetic is the same as numpy's, operation for operation, so the pixels are too."""
 
     def __init__(self, width: int, height: int) -> None:
         self.width, self.height = width, height
@@ -276,38 +288,47 @@ class _Painter:
     def _pixels(self, points_cam: np.ndarray) -> np.ndarray:
         return np.round(self.project(points_cam) * 16).astype(np.int32)  # 4 fractional bits
 
+    def _pixel(self, x: float, y: float, z: float) -> tuple[int, int]:
+        """`_pixels` of one point, in floats."""
+        scale = self.focal / z
+        u = min(max(x * scale + self.cx, -1e5), 1e5)
+        v = min(max(y * scale + self.cy, -1e5), 1e5)
+        return round(u * 16), round(v * 16)  # both round half to even, as np.round
+
     def polygon(self, image, points_world, color) -> None:
         clipped = _clip_polygon_near(self.to_camera(points_world))
         if len(clipped) >= 3:
             cv2.fillPoly(image, [self._pixels(clipped)], color, cv2.LINE_AA, 4)
 
     def segment(self, image, a_cam, b_cam, radius_m, color, thickness_px: int | None = None) -> None:
-        if a_cam[2] < NEAR_M and b_cam[2] < NEAR_M:
+        ax, ay, az = a_cam if isinstance(a_cam, tuple) else a_cam.tolist()
+        bx, by, bz = b_cam if isinstance(b_cam, tuple) else b_cam.tolist()
+        if az < NEAR_M and bz < NEAR_M:
             return
-        if a_cam[2] < NEAR_M or b_cam[2] < NEAR_M:
-            inside, outside = (a_cam, b_cam) if a_cam[2] >= NEAR_M else (b_cam, a_cam)
-            t = (NEAR_M - inside[2]) / (outside[2] - inside[2])
-            a_cam, b_cam = inside, inside + t * (outside - inside)
+        if az < NEAR_M or bz < NEAR_M:
+            if az < NEAR_M:  # a is the one outside
+                ax, ay, az, bx, by, bz = bx, by, bz, ax, ay, az
+            t = (NEAR_M - az) / (bz - az)
+            bx, by, bz = ax + t * (bx - ax), ay + t * (by - ay), az + t * (bz - az)
         if thickness_px is None:
-            depth = max((a_cam[2] + b_cam[2]) / 2, NEAR_M)
-            thickness_px = int(np.clip(2 * radius_m * self.focal / depth, 1, 120))
-        pa, pb = self._pixels(np.stack([a_cam, b_cam]))
-        cv2.line(image, tuple(pa), tuple(pb), color, thickness_px, cv2.LINE_AA, 4)
+            depth = max((az + bz) / 2, NEAR_M)
+            thickness_px = int(min(max(2 * radius_m * self.focal / depth, 1), 120))
+        cv2.line(image, self._pixel(ax, ay, az), self._pixel(bx, by, bz), color, thickness_px, cv2.LINE_AA, 4)
 
     def disc(self, image, center_cam, radius_m, color) -> None:
-        if center_cam[2] < NEAR_M:
+        x, y, z = center_cam.tolist()
+        if z < NEAR_M:
             return
-        radius_px = int(np.clip(radius_m * self.focal / center_cam[2], 1, 200) * 16)
-        cv2.circle(image, tuple(self._pixels(center_cam)), radius_px, color, -1, cv2.LINE_AA, 4)
+        radius_px = int(min(max(radius_m * self.focal / z, 1), 200) * 16)
+        cv2.circle(image, self._pixel(x, y, z), radius_px, color, -1, cv2.LINE_AA, 4)
 
     def box(self, image, box: SimBox) -> None:
         corners = _box_corners(box.position_m, box.size_m)
-        for face, normal in _BOX_FACES:
-            normal = np.asarray(normal, dtype=np.float64)
-            center = corners[list(face)].mean(axis=0)
-            if np.dot(normal, self.eye - center) <= 0:
+        eye = self.eye.tolist()
+        for face, axis, sign, shade in _BOX_FACE_DRAWING:
+            # The face centre along its normal's axis is the corners' shared coordinate.
+            if sign * (eye[axis] - float(corners[face[0], axis])) <= 0:
                 continue  # faces away from the camera
-            shade = 0.55 + 0.45 * max(0.0, float(np.dot(normal, _LIGHT_DIR)))
             color = tuple(int(c * shade) for c in box.color_rgb)
             self.polygon(image, corners[list(face)], color)
 

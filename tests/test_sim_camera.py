@@ -227,3 +227,18 @@ def test_the_operator_moves_the_box_between_the_zones():
             scene.update(tcp, sample.gripper * GRIPPER_MAX_M)
         assert scene.held is None
         assert np.allclose(scene.boxes[0].position_m[:2], window.place_xy, atol=0.01), k
+
+
+def test_a_point_projected_in_floats_lands_on_the_pixel_the_array_projection_gives():
+    from sim_drivers.camera import _Painter
+
+    painter = _Painter(320, 240)
+    rng = np.random.default_rng(3)
+    # At z = focal a point's pixel is (x + cx, y + cy): these land exactly halfway between two
+    # sixteenths of a pixel, where the rounding rule decides.
+    ties = [[(k + 0.5) / 16 - painter.cx, (k + 0.5) / 16 - painter.cy, painter.focal] for k in range(-40, 40)]
+    points = np.concatenate([rng.uniform([-2, -2, 0.02], [2, 2, 3], (2000, 3)),
+                             rng.uniform([-50, -50, 0.02], [50, 50, 0.03], (200, 3)),  # far off screen: clipped
+                             ties])
+    for point in points:
+        assert painter._pixel(*point.tolist()) == tuple(painter._pixels(point).tolist())
