@@ -102,13 +102,14 @@ def video_stamps(dataset_dir: Path, episode_index: int, key: str) -> list[int]:
 
 def write_sim_config(path: Path, root: Path, channel: str) -> Path:
     """config/sim.toml on its own CAN channel, socket and sim-rig directory, datasets under
-    ``root``/crash, the synthetic operator recording short episodes on its own (idle 1 s, 3x speed),
+    ``root``/crash, the synthetic operator recording short episodes on its own (idle 1 s, 6x speed:
+    its moves then go as fast as its joint speed limit lets them: a few seconds an episode),
     both cameras at 320x240 (a quarter of the rendering and encoding)."""
     text = (REPO / "config" / "sim.toml").read_text()  # this tree's, which its daemon (cwd REPO) runs with
     replacements = {
         r'^channel = .*$': f'channel = "{channel}"',
         r'^idle_s = .*$': "idle_s = 1.0",
-        r'^time_scale = .*$': "time_scale = 3.0",
+        r'^time_scale = .*$': "time_scale = 6.0",
         r'^engage_ramp_s = .*$': "engage_ramp_s = 0.5",
         r'^root = .*$': f'root = "{root}"',
         r'^name = "sim_demo".*$': 'name = "crash"',
