@@ -248,6 +248,7 @@ _BOX_FACES = (
     ((0, 4, 5, 1), (0, -1, 0)), ((2, 3, 7, 6), (0, 1, 0)),
     ((0, 2, 6, 4), (0, 0, -1)), ((1, 5, 7, 3), (0, 0, 1)),
 )
+_LIGHT_DIR = np.array([0.3, -0.4, 0.87]) / np.linalg.norm([0.3, -0.4, 0.87])
 
 
 def _face_drawing(face, normal) -> tuple[tuple[int, ...], int, float, float]:
@@ -255,7 +256,8 @@ def _face_drawing(face, normal) -> tuple[tuple[int, ...], int, float, float]:
     axis = next(i for i, n in enumerate(normal) if n)
     shade = 0.55 + 0.45 * max(0.0, float(np.dot(np.asarray(normal, dtype=np.float64), _LIGHT_DIR)))
     return face, axis, float(normal[axis]), shade
-_LIGHT_DIR = np.array([0.3, -0.4, 0.87]) / np.linalg.norm([0.3, -0.4, 0.87])
+
+
 _BOX_FACE_DRAWING = tuple(_face_drawing(face, normal) for face, normal in _BOX_FACES)
 
 
@@ -301,8 +303,8 @@ class _Painter:
             cv2.fillPoly(image, [self._pixels(clipped)], color, cv2.LINE_AA, 4)
 
     def segment(self, image, a_cam, b_cam, radius_m, color, thickness_px: int | None = None) -> None:
-        ax, ay, az = a_cam if isinstance(a_cam, tuple) else a_cam.tolist()
-        bx, by, bz = b_cam if isinstance(b_cam, tuple) else b_cam.tolist()
+        ax, ay, az = a_cam.tolist()
+        bx, by, bz = b_cam.tolist()
         if az < NEAR_M and bz < NEAR_M:
             return
         if az < NEAR_M or bz < NEAR_M:

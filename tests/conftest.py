@@ -14,6 +14,7 @@ two kinds of tests:
 """
 
 import fcntl
+import functools
 import os
 import resource
 import shutil
@@ -48,6 +49,7 @@ def pytest_collection_modifyitems(items):
         item.add_marker(pytest.mark.xdist_group(item.path.name if is_batch(item) else REAL_TIME_GROUP))
 
 
+@functools.cache  # a worker's rights do not change during a run
 def _can_lower_niceness_to(niceness: int) -> bool:
     with open("/proc/self/status") as f:
         effective = next((int(line.split()[1], 16) for line in f if line.startswith("CapEff:")), 0)
