@@ -160,6 +160,9 @@ class TimingSettings:
 
     realtime_priority: int = 40  # SCHED_FIFO priority where permitted; 0 = never ask for it
     nice: int = -5  # niceness asked for instead when SCHED_FIFO is not permitted
+    # Niceness of the recording process's whole session where the kernel shares the CPU between
+    # sessions first (autogroup scheduling); 0 = leave it (see app.recording.scheduling).
+    session_nice: int = -5
     switch_interval_s: float = 0.001  # the interpreter's thread switch interval (default 5 ms)
 
 
@@ -502,6 +505,7 @@ def _timing(s: _Section) -> TimingSettings:
     out = TimingSettings(
         realtime_priority=s.integer("realtime_priority", 40, lo=0, hi=99),
         nice=s.integer("nice", -5, lo=-20, hi=19),
+        session_nice=s.integer("session_nice", -5, lo=-20, hi=19),
         switch_interval_s=s.number("switch_interval_s", 0.001, lo=0.0001, hi=0.1),
     )
     s.check_unknown()

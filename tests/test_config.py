@@ -23,6 +23,7 @@ def test_shipped_configs_load():
     assert sim.raw_dir == sim.dataset.root / sim.dataset.name / "raw"
     assert sim.isr_dir == sim.dataset.root / sim.dataset.name / "isr"
     assert not sim.sim_rig.in_recording_process and sim.sim_rig.runtime_dir.is_absolute()
+    assert sim.timing.nice == -5 and sim.timing.session_nice == -5
     real = load_config(CONFIG_DIR / "piper_alicia.toml")
     assert not real.simulated
     assert real.follower.interface == "socketcan" and real.follower.channel == "can0"
@@ -68,6 +69,7 @@ def test_alicia_preset_gives_the_published_factors():
         ("dataset", "gop", 301, "dataset.gop = 301: must be <= 300"),
         ("dataset", "gop", 1.5, "dataset.gop = 1.5: expected an integer"),
         ("daemon", "on_sigterm", "explode", "allowed values are save, discard"),
+        ("timing", "session_nice", -21, "timing.session_nice = -21: must be >= -20"),
         ("sim_rig", "runtime_dir", "/tmp/" + "d" * 100, "at most 107 fit a Unix socket"),
         ("sim_rig", "start_timeout_s", 0, "sim_rig.start_timeout_s = 0: must be > 0"),
         ("sim_rig", "in_recording_process", "yes", "sim_rig.in_recording_process = 'yes'"),

@@ -76,6 +76,13 @@ def test_daemon_socket_ctl_and_sigterm_saves(tmp_path):
         wait_until(lambda: send_command(socket_path, "status")["state"] == "teleop", 10, what="teleop in the status")
         status = _ctl(socket_path, "status")
         assert status["ok"] and status["state"] == "teleop" and status["activity"] == "idle"
+        # It leads its own session (as when the TUI or systemd starts it): the session asks for its niceness.
+        session = send_command(socket_path, "hello")["scheduling"]["session"]
+        assert session["requested"] == -5, session
+        if session["nice"] is not None:  # the kernel schedules by session
+            assert session["nice"] == -5 or "not permitted" in session["note"], session
+            with open(f"/proc/{run.proc.pid}/autogroup") as f:
+                assert f.read().split()[-1] == str(session["nice"])
 
         assert _ctl(socket_path, "start")["accepted"] == "start"
         run.wait_for(r"recording episode 1")

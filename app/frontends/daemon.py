@@ -24,7 +24,7 @@ from app.config import RigConfig
 from app.frontends.control import ControlServer
 from app.recording.commands import COMMANDS, PROTOCOL_VERSION, CommandSpec
 from app.recording.health import rig_rows
-from app.recording.scheduling import SchedulingReport, schedule_threads
+from app.recording.scheduling import SchedulingReport, schedule_session, schedule_threads
 from app.recording.session import Session
 from app.recording.snapshot import EventKind, Health, SessionState, Snapshot
 
@@ -199,6 +199,10 @@ class Daemon:
                 previous_handlers[sig] = signal.signal(sig, lambda s, _f: self.request_stop(signal.Signals(s).name))
             except ValueError:  # not the main thread (tests): the caller stops us instead
                 pass
+        # The session's niceness covers the children too (the copy worker, the sim-rig): one setting
+        # for every process of the session, whenever it starts.
+        self.scheduling.session = schedule_session(cfg.timing.session_nice)
+        log.info("scheduling: %s", self.scheduling.session.describe())
         prepare_error: Exception | None = None
         try:
             # Before the control socket's thread starts: with this the only thread, the copy worker

@@ -6,13 +6,21 @@ may wait. Linux schedules threads individually, so the critical ones ask for SCH
 configured priority; where that is not permitted (no CAP_SYS_NICE, RLIMIT_RTPRIO 0) they ask for
 a negative niceness instead, and where that is refused too they keep the default. Children (the
 standardized-copy worker) are unaffected: policies are set per thread, after they are spawned.
+
+Most desktop kernels share the CPU between sessions before threads (autogroup scheduling): there a
+niceness counts only against the threads of the same session, and a TUI or a desktop application in
+another session takes as much CPU as the whole recording process, whatever its niceness. The daemon
+therefore also asks for a niceness for its session (``schedule_session``), where it leads one.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 log = logging.getLogger(__name__)
 
@@ -27,18 +35,35 @@ class ThreadScheduling:
     note: str = ""
 
 
+@dataclass(frozen=True)
+class SessionScheduling:
+    """The niceness of this process's session (its autogroup) and, where it differs from what was
+    asked for, why."""
+
+    requested: int
+    nice: int | None  # None: the kernel does not schedule by session
+    note: str = ""
+
+    def describe(self) -> str:
+        if self.nice is None:
+            return f"session: {self.note}"
+        return f"session nice {self.nice}" + (f" ({self.note})" if self.note else "")
+
+
 @dataclass
 class SchedulingReport:
-    """What the process asked for and what each critical thread got."""
+    """What the process asked for and what each critical thread, and its session, got."""
 
     requested_priority: int
     requested_nice: int
     threads: list[ThreadScheduling] = field(default_factory=list)
+    session: SessionScheduling | None = None
 
     def summary(self) -> str:
-        if not self.threads:
-            return "default scheduling (no critical thread registered)"
-        kinds = sorted({self._describe(t) for t in self.threads})
+        kinds = (sorted({self._describe(t) for t in self.threads}) if self.threads
+                 else ["default scheduling (no critical thread registered)"])
+        if self.session is not None:
+            kinds.append(self.session.describe())
         return "; ".join(kinds)
 
     @staticmethod
@@ -53,6 +78,7 @@ class SchedulingReport:
             "summary": self.summary(),
             "requested": {"realtime_priority": self.requested_priority, "nice": self.requested_nice},
             "threads": [vars(t) for t in self.threads],
+            "session": None if self.session is None else vars(self.session),
         }
 
 
@@ -98,3 +124,49 @@ def schedule_threads(threads: dict[str, int], *, realtime_priority: int, nice: i
         if entry.note:
             log.warning("thread %s: %s", name, entry.note)
     return report
+
+
+AUTOGROUP_ENABLED_PATH = Path("/proc/sys/kernel/sched_autogroup_enabled")
+AUTOGROUP_PATH = Path("/proc/self/autogroup")
+
+
+def _autogroup_nice(autogroup: Path) -> int:
+    return int(autogroup.read_text().split()[-1])  # "/autogroup-45 nice 0"
+
+
+def schedule_session(nice: int, *, leads_session: bool | None = None, autogroup: Path = AUTOGROUP_PATH,
+                     enabled: Path = AUTOGROUP_ENABLED_PATH,
+                     wait: Callable[[float], None] = time.sleep) -> SessionScheduling:
+    """Asks for niceness ``nice`` (0: none) for this process's session, where the kernel schedules by
+    session and this process leads its own: a shell's session (the daemon started from a terminal)
+    is the shell's and its other jobs' too, and is left alone. A negative niceness needs the same
+    permission as a thread's (CAP_SYS_NICE or RLIMIT_NICE)."""
+    try:
+        current = _autogroup_nice(autogroup)
+        scheduled_by_session = enabled.read_text().strip() == "1"
+    except (OSError, ValueError, IndexError):
+        return SessionScheduling(nice, None, "the kernel does not schedule by session")
+    if not scheduled_by_session:
+        return SessionScheduling(nice, None, "scheduling by session (autogroup) is off")
+    if nice == 0 or nice == current:
+        return SessionScheduling(nice, current)
+    if leads_session is None:
+        leads_session = os.getsid(0) == os.getpid()
+    if not leads_session:
+        return SessionScheduling(nice, current, f"nice {nice} not asked: the session is its starter's")
+    refusal = _ask_autogroup_nice(autogroup, nice)
+    if isinstance(refusal, BlockingIOError):  # without CAP_SYS_ADMIN the kernel takes one change a second
+        wait(1.1)
+        refusal = _ask_autogroup_nice(autogroup, nice)
+    if refusal is None:
+        return SessionScheduling(nice, _autogroup_nice(autogroup))
+    reason = "not permitted" if isinstance(refusal, PermissionError) else f"failed: {refusal.strerror or refusal}"
+    return SessionScheduling(nice, current, f"nice {nice} {reason}")
+
+
+def _ask_autogroup_nice(autogroup: Path, nice: int) -> OSError | None:
+    try:
+        autogroup.write_text(str(nice))
+    except OSError as exc:
+        return exc
+    return None
