@@ -18,6 +18,7 @@ from textual.reactive import reactive
 from textual.widgets import ProgressBar, Static
 from textual_plotext import PlotextPlot
 
+from app.frontends.tui.grid import GridColumn, text_grid
 from app.frontends.tui.preview import IsrPreview
 from app.recording.snapshot import DeviceRow
 
@@ -115,20 +116,13 @@ class RigStatus(Static):
 
     rows: reactive[tuple[DeviceRow, ...]] = reactive(tuple)
 
-    def render(self) -> Table:
-        table = Table(box=None, expand=True, padding=(0, 1), header_style="dim")
-        table.add_column("device", no_wrap=True)
-        table.add_column("status", no_wrap=True)
-        table.add_column("rate", justify="right", no_wrap=True)
-        table.add_column("age", justify="right", no_wrap=True)
-        table.add_column("errors", ratio=1, overflow="ellipsis", no_wrap=True)
-        table.add_column("serial / firmware", no_wrap=True)
-        for row in self.rows:
-            style = HEALTH_STYLES.get(row.health, "")
-            table.add_row(row.name, Text(row.status, style=style), row.rate, row.age, row.errors, row.identity)
-        if not self.rows:
-            table.add_row("—", "not connected", "", "", "", "")
-        return table
+    columns = (GridColumn("device"), GridColumn("status"), GridColumn("rate", "right"), GridColumn("age", "right"),
+               GridColumn("errors", flexible=True), GridColumn("serial / firmware"))
+
+    def render(self) -> Text:
+        rows = [(row.name, Text(row.status, style=HEALTH_STYLES.get(row.health, "")), row.rate, row.age, row.errors,
+                 row.identity) for row in self.rows]
+        return text_grid(self.columns, rows or [("—", "not connected", "", "", "", "")], self.size.width or None)
 
 
 # ------------------------------------------------------------------ joints
@@ -178,12 +172,12 @@ class JointPanel(Static):
 
     rows: reactive[tuple[JointRow, ...]] = reactive(tuple)
 
-    def render(self) -> Table:
-        table = Table(box=None, expand=True, padding=(0, 1), header_style="dim")
-        for name, style in (("joint", ""), ("min", "dim"), ("leader", ""), ("command", ""), ("follower", ""),
-                            ("max", "dim")):
-            table.add_column(name, justify="left" if name == "joint" else "right", style=style, no_wrap=True)
-        table.add_column("within limits", justify="center", no_wrap=True)
+    columns = (GridColumn("joint"), GridColumn("min", "right", "dim"), GridColumn("leader", "right"),
+               GridColumn("command", "right"), GridColumn("follower", "right"), GridColumn("max", "right", "dim"),
+               GridColumn("within limits", "center"))
+
+    def render(self) -> Text:
+        rows = []
         for row in self.rows:
             digits = 4 if row.name == "gripper" else 3
 
@@ -193,10 +187,9 @@ class JointPanel(Static):
                 level = limit_level(value, row.lo, row.hi) if row.warn_near_limits else "ok"
                 return Text(f"{value:+.{digits}f}", style=LIMIT_STYLES[level])
 
-            table.add_row(row.name, f"{row.lo:+.{digits}f}", cell(row.leader), cell(row.command),
-                          cell(row.follower), f"{row.hi:+.{digits}f}",
-                          gauge(row.follower, row.lo, row.hi, warn=row.warn_near_limits))
-        return table
+            rows.append((row.name, f"{row.lo:+.{digits}f}", cell(row.leader), cell(row.command), cell(row.follower),
+                         f"{row.hi:+.{digits}f}", gauge(row.follower, row.lo, row.hi, warn=row.warn_near_limits)))
+        return text_grid(self.columns, rows, self.size.width or None)
 
 
 # ------------------------------------------------------------------ episodes
@@ -223,28 +216,25 @@ class EpisodeTable(Static):
     rows: reactive[tuple[EpisodeRow, ...]] = reactive(tuple)
     max_rows = 12
 
-    def render(self) -> Table:
-        table = Table(box=None, expand=True, padding=(0, 1), header_style="dim")
-        for name, justify in (("#", "right"), ("index", "right"), ("length", "right"), ("raw", "right"),
-                              ("ISR", "right"), ("kept", "right"), ("state", "left"), ("ISR copy", "left")):
-            table.add_column(name, justify=justify, no_wrap=True)
-        table.add_column("note", ratio=1, overflow="ellipsis", no_wrap=True)
-        rows = self.rows[-self.max_rows:]
-        for row in rows:
-            table.add_row(
-                str(row.number),
-                "—" if row.episode_index is None else str(row.episode_index),
-                format_duration(row.duration_s),
-                str(row.raw_frames),
-                "—" if row.isr_frames is None else str(row.isr_frames),
-                format_ratio(row.kept_ratio),
-                Text(row.state, style=EPISODE_STATE_STYLES.get(row.state, "")),
-                Text(row.copy, style="green" if row.copy == "written" else ""),
-                Text(row.message, style="dim"),
-            )
+    columns = (GridColumn("#", "right"), GridColumn("index", "right"), GridColumn("length", "right"),
+               GridColumn("raw", "right"), GridColumn("ISR", "right"), GridColumn("kept", "right"), GridColumn("state"),
+               GridColumn("ISR copy"), GridColumn("note", flexible=True))
+
+    def render(self) -> Text:
+        rows = [(
+            str(row.number),
+            "—" if row.episode_index is None else str(row.episode_index),
+            format_duration(row.duration_s),
+            str(row.raw_frames),
+            "—" if row.isr_frames is None else str(row.isr_frames),
+            format_ratio(row.kept_ratio),
+            Text(row.state, style=EPISODE_STATE_STYLES.get(row.state, "")),
+            Text(row.copy, style="green" if row.copy == "written" else ""),
+            Text(row.message, style="dim"),
+        ) for row in self.rows[-self.max_rows:]]
         if not rows:
-            table.add_row("", "", "", "", "", "", Text("no episode yet", style="dim"), "", "")
-        return table
+            rows = [("", "", "", "", "", "", Text("no episode yet", style="dim"), "", "")]
+        return text_grid(self.columns, rows, self.size.width or None)
 
 
 class CopyProgress(Horizontal):
