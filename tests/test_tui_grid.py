@@ -37,11 +37,7 @@ def rich_table_lines(columns, rows, width: int) -> list[str]:
                                            (EpisodeTable.columns, EPISODE_ROWS)], ids=["joints", "rig", "episodes"])
 @pytest.mark.parametrize("width", [76, 95, 120, 150])
 def test_the_grid_lays_out_the_widgets_tables_as_rich_did(columns, rows, width):
-    grid = text_grid(columns, rows, width)
-    expected = rich_table_lines(columns, rows, width)
-    if max(len(line) for line in expected) > width:
-        pytest.skip("narrower than the table's fixed columns")
-    assert grid.plain.split("\n") == [line.rstrip("\n") for line in expected]
+    assert text_grid(columns, rows, width).plain.split("\n") == rich_table_lines(columns, rows, width)
 
 
 def test_the_spare_width_goes_to_the_flexible_column_and_a_shortfall_is_cut_with_an_ellipsis():

@@ -1,10 +1,10 @@
 """Aligned columns drawn as one styled Text, for the tables the operator's screen redraws many
 times a second (joints, rig, episodes).
 
-Rich's Table measures every cell of every column on each draw; at 10 Hz those three tables were
-most of the TUI's CPU, and the TUI shares the machine with the recording. The layout here is the
-one those tables used (no box, one space of padding each side of a cell, the header dim), from
-widths that are plain string lengths: a tenth of the cost.
+Rich's Table measures every cell of every column on each draw; at 10 Hz those three tables took
+about half of the TUI's CPU, and the TUI shares the machine with the recording. The layout here is
+the one those tables used (no box, one space of padding each side of a cell, the header dim), from
+widths that are plain string lengths.
 """
 
 from __future__ import annotations
