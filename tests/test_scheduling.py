@@ -26,11 +26,12 @@ REPO = Path(__file__).resolve().parents[1]
 class FakeAutogroup:
     """/proc/self/autogroup as the kernel shows it; a write sets the niceness or raises `refuse`."""
 
-    def __init__(self, nice: int = 0, refuse: OSError | None = None):
-        self.nice, self.refuse, self.writes = nice, refuse, []
+    def __init__(self, nice: int = 0, refuse: OSError | None = None, own_group: bool = True):
+        self.nice, self.refuse, self.own_group, self.writes = nice, refuse, own_group, []
 
     def read_text(self) -> str:
-        return f"/autogroup-12 nice {self.nice}\n"
+        # The kernel prints nothing for a process in its default group rather than a session's own.
+        return f"/autogroup-12 nice {self.nice}\n" if self.own_group else ""
 
     def write_text(self, text: str) -> None:
         self.writes.append(text)
@@ -92,6 +93,15 @@ def test_kernels_that_do_not_schedule_by_session(tmp_path, autogroup_on):
     assert got.nice is None and "off" in got.note and group.writes == []
 
 
+def test_a_process_in_the_kernels_default_group_asks_for_nothing(autogroup_on):
+    """A process whose session never got a group of its own (a container's, started without a new
+    session) reads an empty autogroup file: there is no session niceness to set or report."""
+    group = FakeAutogroup(own_group=False)
+    got = schedule_session(-5, leads_session=True, autogroup=group, enabled=autogroup_on)
+    assert got.nice is None and group.writes == []
+    assert got.describe() == "session: this process is in the kernel's default group, not a session's own"
+
+
 def test_the_report_names_the_threads_and_the_session():
     report = SchedulingReport(40, -5, [ThreadScheduling("control-tick", 1, "SCHED_FIFO", 40, 0)],
                               SessionScheduling(-5, -5))
@@ -115,5 +125,7 @@ def test_on_this_kernel_a_new_session_gets_its_niceness_and_a_shared_one_keeps_i
     assert json.loads(out.stdout) == [3, "", "3"]
     if os.getsid(0) != os.getpid():
         before = AUTOGROUP_PATH.read_text()
-        assert "not asked" in schedule_session(3).note
+        # In a container whose processes never started a session, this one is in the default group.
+        expected = "not asked" if before.strip() else "the kernel's default group"
+        assert expected in schedule_session(3).note
         assert AUTOGROUP_PATH.read_text() == before

@@ -130,8 +130,16 @@ AUTOGROUP_ENABLED_PATH = Path("/proc/sys/kernel/sched_autogroup_enabled")
 AUTOGROUP_PATH = Path("/proc/self/autogroup")
 
 
+class _NoAutogroup(Exception):
+    """The process is in the kernel's default group, not in a session's own: the kernel then shows an
+    empty /proc/self/autogroup (as in a container whose processes never started a session)."""
+
+
 def _autogroup_nice(autogroup: Path) -> int:
-    return int(autogroup.read_text().split()[-1])  # "/autogroup-45 nice 0"
+    fields = autogroup.read_text().split()  # "/autogroup-45 nice 0"
+    if not fields:
+        raise _NoAutogroup
+    return int(fields[-1])
 
 
 def schedule_session(nice: int, *, leads_session: bool | None = None, autogroup: Path = AUTOGROUP_PATH,
@@ -144,7 +152,9 @@ def schedule_session(nice: int, *, leads_session: bool | None = None, autogroup:
     try:
         current = _autogroup_nice(autogroup)
         scheduled_by_session = enabled.read_text().strip() == "1"
-    except (OSError, ValueError, IndexError):
+    except _NoAutogroup:
+        return SessionScheduling(nice, None, "this process is in the kernel's default group, not a session's own")
+    except (OSError, ValueError):
         return SessionScheduling(nice, None, "the kernel does not schedule by session")
     if not scheduled_by_session:
         return SessionScheduling(nice, None, "scheduling by session (autogroup) is off")
