@@ -3,10 +3,11 @@
 Prints a Markdown report (command line, machine, one column per run and episode length).
 Usage:  .venv/bin/python benchmarks/bench_record.py [--durations 30,120,300 | --quick] [--frontends headless,tui]
             [--sim-rig own,in-process] [--gops 1,2] [--runs RUN,...] [--estop-trials 20] [--session-s 600]
-            [--json out.json]
+            [--camera-size 640x480] [--engage-ramp-s 2] [--json out.json]
 
 Setup: the simulated rig of `config/sim.toml` (two 640x480 cameras at 30 Hz, the Alicia-D leader on a
-pty, the Piper on a CAN bus). The synthetic operator keeps moving the arm (so the cameras see motion,
+pty, the Piper on a CAN bus; `--camera-size` makes the cameras smaller and `--engage-ramp-s` the
+follower's ramp to the leader at each engage shorter, for a quick check that the benchmark runs). The synthetic operator keeps moving the arm (so the cameras see motion,
 as in a demonstration), but its button presses are ignored (`[operator] press_buttons = false`): the
 benchmark starts and saves every episode itself, at exactly the requested length. Each write path runs
 in its own worker process, so memory and CPU figures are not mixed, and records one unreported warm-up
@@ -103,6 +104,7 @@ RUN_TITLES = {"isr-teleop:headless": "isr-teleop headless", "isr-teleop:tui": "i
 # Where the simulated devices run: the sim-rig process, or inside the recording process.
 PLACEMENTS = ("own", "in-process")
 PLACEMENT_TITLES = {"own": "sim-rig process", "in-process": "sims in-process"}
+RIG_CAMERA_SIZE = (640, 480)  # config/sim.toml's, as the D435s record
 # A run is its base and tags: "isr-teleop:headless@gop2@own" is the headless daemon with raw keyframe
 # interval 2, the simulators in the sim-rig process. The runs of a default invocation:
 RUNS = tuple(f"{base}@{placement}" for placement in PLACEMENTS for base in BASE_RUNS)
@@ -642,10 +644,12 @@ class ProcessCpu:
 
 def _sim_config_text(workdir: Path, *, name: str, socket_path: Path, channel: str, idle_s: float,
                      press_buttons: bool, gop: int = 1, placement: str = "own", runtime_dir: Path | None = None,
-                     realtime: bool = True) -> str:
+                     realtime: bool = True, camera_size: tuple[int, int] = RIG_CAMERA_SIZE,
+                     engage_ramp_s: float | None = None) -> str:
     """config/sim.toml for one benchmark daemon: its own CAN channel, socket, sim-rig directory and
-    dataset root, the raw videos' keyframe interval and the simulators where ``placement`` says;
-    without ``realtime``, no thread asks for SCHED_FIFO (runs sharing the machine at once)."""
+    dataset root, the raw videos' keyframe interval, both cameras' size, the engage ramp (None: the
+    config's) and the simulators where ``placement`` says; without ``realtime``, no thread asks for SCHED_FIFO (runs sharing the machine
+    at once)."""
     import re
 
     text = (REPO / "config" / "sim.toml").read_text()
@@ -658,6 +662,10 @@ def _sim_config_text(workdir: Path, *, name: str, socket_path: Path, channel: st
               ("sim_rig", "runtime_dir"): f'"{runtime_dir or short_runtime_dir()}"'}
     if not realtime:
         values[("timing", "realtime_priority")] = "0"
+    if engage_ramp_s is not None:
+        values[("safety", "engage_ramp_s")] = repr(float(engage_ramp_s))
+    sized = {"width": str(camera_size[0]), "height": str(camera_size[1])}
+    resized = 0
     lines = text.splitlines()
     section = ""
     for i, line in enumerate(lines):
@@ -668,7 +676,11 @@ def _sim_config_text(workdir: Path, *, name: str, socket_path: Path, channel: st
         key = re.match(r"^(\w+) = ", line)
         if key and (section, key.group(1)) in values:
             lines[i] = f"{key.group(1)} = {values.pop((section, key.group(1)))}"
+        elif key and section == "cameras" and key.group(1) in sized:  # each [[cameras]] table
+            lines[i] = f"{key.group(1)} = {sized[key.group(1)]}"
+            resized += 1
     assert not values, f"keys not found in config/sim.toml: {values}"
+    assert resized == 4, f"expected two cameras' width and height in config/sim.toml, found {resized} of them"
     text = "\n".join(lines) + "\n"
     return text
 
@@ -678,7 +690,8 @@ class DaemonUnderTest:
     and the benchmark's own client on the same socket (polling at 2 Hz, as a light ctl would)."""
 
     def __init__(self, workdir: Path, *, frontend: str, idle_s: float, press_buttons: bool, gop: int = 1,
-                 placement: str = "own", realtime: bool = True):
+                 placement: str = "own", realtime: bool = True, camera_size: tuple[int, int] = RIG_CAMERA_SIZE,
+                 engage_ramp_s: float | None = None):
         from app.frontends.client import DaemonClient
         from app.frontends.daemon_process import DaemonProcess, daemon_command
 
@@ -692,7 +705,8 @@ class DaemonUnderTest:
         config_path.write_text(_sim_config_text(workdir / "data", name="bench", socket_path=self.socket_path,
                                                 channel=f"bench-can-{os.getpid()}", idle_s=idle_s,
                                                 press_buttons=press_buttons, gop=gop, placement=placement,
-                                                runtime_dir=self.runtime_dir, realtime=realtime))
+                                                runtime_dir=self.runtime_dir, realtime=realtime,
+                                                camera_size=camera_size, engage_ramp_s=engage_ramp_s))
         self.gop = gop
         self.raw_dir = workdir / "data" / "bench" / "raw"
         self.isr_dir = workdir / "data" / "bench" / "isr"
@@ -818,7 +832,8 @@ def run_isr_teleop(args, workdir: Path, results: list[dict]) -> None:
     """The product's write path as labs run it: the daemon process, headless or with the TUI."""
     frontend = args.frontend
     rig = DaemonUnderTest(workdir / f"isr-teleop-{frontend}", frontend=frontend, idle_s=args.operator_idle_s,
-                          press_buttons=False, gop=args.gop, placement=args.placement, realtime=not args.parallel)
+                          press_buttons=False, gop=args.gop, placement=args.placement, realtime=not args.parallel,
+                          camera_size=args.camera_size, engage_ramp_s=args.engage_ramp_s)
     sampler = RssSampler(pid=rig.daemon.pid)
     sampler.start()
     probe = MachineStallProbe().start()
@@ -930,7 +945,8 @@ def run_operator_session(args, workdir: Path, results: list[dict]) -> None:
     """The synthetic operator records on its own for --session-s with the TUI attached, as an
     operator's session would go: every episode it saves or that is aborted is reported."""
     rig = DaemonUnderTest(workdir / "session", frontend="tui", idle_s=4.0, press_buttons=True,
-                          placement=args.placement, realtime=not args.parallel)
+                          placement=args.placement, realtime=not args.parallel, camera_size=args.camera_size,
+                          engage_ramp_s=args.engage_ramp_s)
     try:
         cpu = rig.cpu_meter()
         deadline = time.monotonic() + args.session_s
@@ -1025,7 +1041,8 @@ def run_lerobot(args, workdir: Path, results: list[dict]) -> None:
 
     from app.datasets.features import ROBOT_TYPE
 
-    config = sim_config(workdir / "lerobot-rig", operator_idle_s=args.operator_idle_s, camera_size=(640, 480))
+    config = sim_config(workdir / "lerobot-rig", operator_idle_s=args.operator_idle_s,
+                        camera_size=args.camera_size)
     config = replace(config, operator=replace(config.operator, press_buttons=False),
                      sim_rig=replace(config.sim_rig, in_recording_process=args.placement == "in-process",
                                      runtime_dir=short_runtime_dir()))
@@ -1362,7 +1379,9 @@ def report(args, machine: dict, load_start, load_end, runs: dict, command: str) 
                    f"{machine['nproc']}-core machine this inflates period errors, save times and copy times; "
                    "re-run on an idle machine for clean figures.")
     out.append("")
-    out.append(f"Rig: simulated (config/sim.toml), 2 cameras 640×480 at 30 Hz, "
+    width, height = args.camera_size
+    sized = "" if tuple(args.camera_size) == RIG_CAMERA_SIZE else " (--camera-size: not the rig's, the figures are not comparable)"
+    out.append(f"Rig: simulated (config/sim.toml), 2 cameras {width}×{height}{sized} at 30 Hz, "
                f"operator moving (idle {args.operator_idle_s:g} s between its demonstrations, its button presses "
                f"ignored); {args.warmup_s:g} s warm-up episode per run not reported. Simulated devices: "
                "'sim-rig process' = in `isr-teleop sim-rig` (the recording process holds the drivers alone: pty, "
@@ -1460,6 +1479,16 @@ def _durations(text: str) -> list[float]:
     return values
 
 
+def _camera_size(text: str) -> tuple[int, int]:
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, e.g. 320x240, got {text!r}") from None
+    if width < 256 or height < 16:
+        raise argparse.ArgumentTypeError(f"{text}: the cameras' frame stamps need at least 256x16 pixels")
+    return width, height
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -1493,6 +1522,12 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="times an episode the session aborted is recorded again (default 3)")
     p.add_argument("--copy-timeout", type=float, default=900.0,
                    help="seconds to wait for a save or a standardized copy (default 900)")
+    p.add_argument("--camera-size", type=_camera_size, default=RIG_CAMERA_SIZE,
+                   help="both cameras' WIDTHxHEIGHT (default 640x480, the rig's); smaller ones cost less to render "
+                        "and encode, for checking that the benchmark runs (the frame stamps need a width of 256)")
+    p.add_argument("--engage-ramp-s", type=float, default=None,
+                   help="seconds the follower ramps to the leader's pose at each engage (default: config/sim.toml's); "
+                        "the e-stop trials engage again after each stop")
     p.add_argument("--parallel", action="store_true",
                    help="run the write paths at the same time (quicker, but they compete for the CPU, so "
                         "the figures are not comparable; for checking that the benchmark runs). No thread asks "
@@ -1554,7 +1589,9 @@ def _worker_command(args, mode: str, workdir: Path) -> list[str]:
            "--warmup-s", str(args.warmup_s), "--operator-idle-s", str(args.operator_idle_s),
            "--copy-timeout", str(args.copy_timeout), "--retries", str(args.retries),
            "--estop-trials", str(args.estop_trials), "--session-s", str(args.session_s),
-           "--gops", ",".join(map(str, args.gops)), *(["--parallel"] if args.parallel else [])]
+           "--gops", ",".join(map(str, args.gops)), "--camera-size", "x".join(map(str, args.camera_size)),
+           *(["--engage-ramp-s", str(args.engage_ramp_s)] if args.engage_ramp_s is not None else []),
+           *(["--parallel"] if args.parallel else [])]
 
 
 def run_workers(args, workdir: Path) -> tuple[dict[str, dict], bool]:

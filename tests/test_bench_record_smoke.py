@@ -1,5 +1,7 @@
 """The recording benchmark still runs end to end (the daemon headless and with the TUI attached, and
-LeRobot's write path; 3 s episodes, e-stops) and shuts down cleanly."""
+LeRobot's write path; 3 s episodes, e-stops) and shuts down cleanly. As in the other recording tests,
+its cameras are 320x240 (a quarter of the rig's rendering and encoding, the same code paths) and the
+follower ramps to the leader in 0.5 s at each engage (three times a run with its e-stops)."""
 
 from __future__ import annotations
 
@@ -7,6 +9,8 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -20,7 +24,9 @@ def test_bench_record_runs_every_write_path_front_end_and_placement(tmp_path):
     runs = "isr-teleop:headless@in-process,isr-teleop:tui@own,lerobot@own"
     proc = subprocess.Popen(
         [sys.executable, str(REPO / "benchmarks" / "bench_record.py"), "--durations", "3", "--warmup-s", "0",
-         "--estop-trials", "2", "--runs", runs, "--retries", "6", "--workdir", str(tmp_path / "work"),
+         "--estop-trials", "2", "--runs", runs, "--retries", "6", "--camera-size", "320x240",
+         "--engage-ramp-s", "0.5",
+         "--workdir", str(tmp_path / "work"),
          "--json", str(out)],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
@@ -34,6 +40,7 @@ def test_bench_record_runs_every_write_path_front_end_and_placement(tmp_path):
     assert ("| metric | target | isr-teleop headless · sims in-process 3 s | isr-teleop + TUI · sim-rig process 3 s "
             "| LeRobot default · sim-rig process 3 s |" in stdout)
     assert "Command: `" in stdout and "nproc" in stdout and "Load average" in stdout
+    assert "2 cameras 320×240 (--camera-size: not the rig's, the figures are not comparable) at 30 Hz" in stdout
     assert "RSS flat in episode length" in stdout
     assert "| leader sample age at the tick p99 / max (ms) |" in stdout
     assert "| isr-teleop + TUI · sim-rig process | 2 |" in stdout  # the e-stop latency table
@@ -94,6 +101,16 @@ def test_gops_and_placements_give_one_run_each():
                                            runtime_dir=Path("/tmp/x"))
     assert "\ngop = 2\n" in config and "\nin_recording_process = true\n" in config
     assert '\nruntime_dir = "/tmp/x"\n' in config
+    assert config.count("\nwidth = 640\n") == 2 and config.count("\nheight = 480\n") == 2  # the rig's
+    small = bench_record._sim_config_text(REPO, name="n", socket_path=REPO / "s.sock", channel="c", idle_s=1.0,
+                                          press_buttons=False, camera_size=(320, 240), engage_ramp_s=0.5)
+    assert small.count("\nwidth = 320\n") == 2 and small.count("\nheight = 240\n") == 2
+    assert "\nwidth = 640\n" not in small and "\nengage_ramp_s = 0.5\n" in small
+    assert "\nengage_ramp_s = 2.0 " in config  # config/sim.toml's, its comment kept
+    assert bench_record.parse_args(["--camera-size", "320x240"]).camera_size == (320, 240)
+    assert bench_record.parse_args([]).camera_size == (640, 480)
+    with pytest.raises(SystemExit):
+        bench_record.parse_args(["--camera-size", "200x100"])  # narrower than the frame stamps
 
 
 def test_late_ticks_at_a_machine_stall_are_told_apart_from_the_others():
