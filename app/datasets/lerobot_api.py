@@ -98,7 +98,7 @@ CONTRACT: dict[str, dict[str, tuple[str, ...] | None]] = {
 # Attributes of lerobot objects (set at run time, so absent from the classes) the product reads.
 INSTANCE_ATTRIBUTES = {
     "LeRobotDatasetMetadata": ("_version", "latest_episode"),
-    "DatasetWriter": ("_streaming_encoder", "episode_buffer"),
+    "DatasetWriter": ("_streaming_encoder", "episode_buffer", "_latest_episode"),
     "StreamingVideoEncoder": ("_frame_queues", "_threads", "_dropped_frames", "_video_paths"),
 }
 
@@ -523,7 +523,8 @@ def open_writer(meta, *, encoder_config, encoder_threads: int | None, queue_maxs
     return WriterSession(meta, writer, encoder)
 
 
-# Columns lerobot's writer reads back as numpy after writing them (its next episode's first index).
+# Columns lerobot's writer reads back as numpy after writing them (`_latest_episode["index"][-1] + 1`
+# is its next episode's first index): given back to it as they came once the episode is written.
 _COLUMNS_READ_BACK = ("index",)
 
 
@@ -532,8 +533,9 @@ def write_columns_as_arrow(writer, meta) -> None:
     encodes numpy columns row by row in Python (0.37 s of a 9 000-frame save, the largest part of
     it). Given Arrow arrays, `from_dict` casts whole columns instead; the table is the same (the
     contract test compares them). So this writer object hands its episode-data step the numeric
-    columns as Arrow arrays; columns of other kinds, and the index lerobot reads back, stay as
-    they are. On this object only, not on lerobot's class."""
+    columns as Arrow arrays, and puts the ones it reads back as numpy into its record of the latest
+    episode afterwards; columns of other kinds stay as they are. On this object only, not on
+    lerobot's class."""
     save_data = attribute(writer, "_save_episode_data")
     if getattr(save_data, "writes_arrow_columns", False):
         return
@@ -542,12 +544,17 @@ def write_columns_as_arrow(writer, meta) -> None:
     def save_episode_data(episode_buffer: dict) -> dict:
         buffer = dict(episode_buffer)
         for key, feature in hf_features.items():
-            if key in _COLUMNS_READ_BACK or key not in buffer:
+            if key not in buffer:
                 continue
             column = arrow_column(buffer[key], feature)
             if column is not None:
                 buffer[key] = column
-        return save_data(buffer)
+        metadata = save_data(buffer)
+        latest = attribute(writer, "_latest_episode")
+        for key in _COLUMNS_READ_BACK:
+            if key in latest:
+                latest[key] = episode_buffer[key]
+        return metadata
 
     save_episode_data.writes_arrow_columns = True
     writer._save_episode_data = save_episode_data
