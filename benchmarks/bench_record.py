@@ -1484,8 +1484,12 @@ def _camera_size(text: str) -> tuple[int, int]:
         width, height = (int(v) for v in text.lower().split("x"))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, e.g. 320x240, got {text!r}") from None
-    if width < 256 or height < 16:
-        raise argparse.ArgumentTypeError(f"{text}: the cameras' frame stamps need at least 256x16 pixels")
+    from sim_drivers.camera import stamp_frame_index
+
+    try:  # the frame stamp's own rule for the smallest frame it fits in
+        stamp_frame_index(np.zeros((max(height, 1), max(width, 1), 3), np.uint8), 0)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"{text}: {exc}") from None
     return width, height
 
 
@@ -1524,7 +1528,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="seconds to wait for a save or a standardized copy (default 900)")
     p.add_argument("--camera-size", type=_camera_size, default=RIG_CAMERA_SIZE,
                    help="both cameras' WIDTHxHEIGHT (default 640x480, the rig's); smaller ones cost less to render "
-                        "and encode, for checking that the benchmark runs (the frame stamps need a width of 256)")
+                        "and encode, for checking that the benchmark runs (no smaller than the frame stamp needs)")
     p.add_argument("--engage-ramp-s", type=float, default=None,
                    help="seconds the follower ramps to the leader's pose at each engage (default: config/sim.toml's); "
                         "the e-stop trials engage again after each stop")

@@ -109,8 +109,9 @@ def test_gops_and_placements_give_one_run_each():
     assert "\nengage_ramp_s = 2.0 " in config  # config/sim.toml's, its comment kept
     assert bench_record.parse_args(["--camera-size", "320x240"]).camera_size == (320, 240)
     assert bench_record.parse_args([]).camera_size == (640, 480)
-    with pytest.raises(SystemExit):
-        bench_record.parse_args(["--camera-size", "200x100"])  # narrower than the frame stamps
+    for too_small in ("200x100", "320x20", "wide"):  # narrower, or lower, than a frame stamp; no size
+        with pytest.raises(SystemExit):
+            bench_record.parse_args(["--camera-size", too_small])
 
 
 def test_late_ticks_at_a_machine_stall_are_told_apart_from_the_others():
