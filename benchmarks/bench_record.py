@@ -7,8 +7,9 @@ Usage:  .venv/bin/python benchmarks/bench_record.py [--durations 30,120,300 | --
 
 Setup: the simulated rig of `config/sim.toml` (two 640x480 cameras at 30 Hz, the Alicia-D leader on a
 pty, the Piper on a CAN bus; `--camera-size` makes the cameras smaller and `--engage-ramp-s` the
-follower's ramp to the leader at each engage shorter, for a quick check that the benchmark runs). The synthetic operator keeps moving the arm (so the cameras see motion,
-as in a demonstration), but its button presses are ignored (`[operator] press_buttons = false`): the
+follower's ramp to the leader at each engage shorter, for a quick check that the benchmark runs). The
+synthetic operator keeps moving the arm (so the cameras see motion, as in a demonstration), but its
+button presses are ignored (`[operator] press_buttons = false`): the
 benchmark starts and saves every episode itself, at exactly the requested length. Each write path runs
 in its own worker process, so memory and CPU figures are not mixed, and records one unreported warm-up
 episode first (first-use costs such as creating the dataset are not what a long session pays per
@@ -648,8 +649,8 @@ def _sim_config_text(workdir: Path, *, name: str, socket_path: Path, channel: st
                      engage_ramp_s: float | None = None) -> str:
     """config/sim.toml for one benchmark daemon: its own CAN channel, socket, sim-rig directory and
     dataset root, the raw videos' keyframe interval, both cameras' size, the engage ramp (None: the
-    config's) and the simulators where ``placement`` says; without ``realtime``, no thread asks for SCHED_FIFO (runs sharing the machine
-    at once)."""
+    config's) and the simulators where ``placement`` says; without ``realtime``, no thread asks for
+    SCHED_FIFO (runs sharing the machine at once)."""
     import re
 
     text = (REPO / "config" / "sim.toml").read_text()
@@ -1380,7 +1381,8 @@ def report(args, machine: dict, load_start, load_end, runs: dict, command: str) 
                    "re-run on an idle machine for clean figures.")
     out.append("")
     width, height = args.camera_size
-    sized = "" if tuple(args.camera_size) == RIG_CAMERA_SIZE else " (--camera-size: not the rig's, the figures are not comparable)"
+    sized = ("" if tuple(args.camera_size) == RIG_CAMERA_SIZE
+             else " (--camera-size: not the rig's, the figures are not comparable)")
     out.append(f"Rig: simulated (config/sim.toml), 2 cameras {width}×{height}{sized} at 30 Hz, "
                f"operator moving (idle {args.operator_idle_s:g} s between its demonstrations, its button presses "
                f"ignored); {args.warmup_s:g} s warm-up episode per run not reported. Simulated devices: "

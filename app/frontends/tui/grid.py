@@ -4,7 +4,7 @@ times a second (joints, rig, episodes).
 Rich's Table measures every cell of every column on each draw; at 10 Hz those three tables took
 about half of the TUI's CPU, and the TUI shares the machine with the recording. The layout here is
 the one those tables used (no box, one space of padding each side of a cell, the header dim), from
-widths that are plain string lengths.
+the cells' own widths.
 """
 
 from __future__ import annotations
